@@ -1,0 +1,149 @@
+"""Glue between Warp element kernels and PyTorch autograd.
+
+A force term is a Warp kernel that reads per-element inputs (positions, rest data, material
+tables) and writes per-element outputs (forces, matrix blocks). ``element_kernel_apply`` runs it
+as a ``torch.autograd.Function``: the forward launches the kernel, the backward launches Warp's
+generated adjoint of the same kernel, so every output (forces *and* matrix blocks) is
+differentiated exactly with respect to every floating-point input.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any, Sequence
+
+import torch
+import warp as wp
+
+wp.config.quiet = True
+wp.init()
+
+
+@dataclass(frozen=True)
+class WarpTypes:
+    """The Warp types of one floating-point precision."""
+
+    scalar: Any
+    vec2: Any
+    vec3: Any
+    vec4: Any
+    mat22: Any
+    mat33: Any
+
+
+@lru_cache(maxsize=None)
+def warp_types(dtype: torch.dtype) -> WarpTypes:
+    """Warp scalar/vector/matrix types matching a torch floating dtype (float32 or float64)."""
+    scalar = {torch.float64: wp.float64, torch.float32: wp.float32}.get(dtype)
+    if scalar is None:
+        raise TypeError(f"clothgrad kernels support float32 and float64, not {dtype}")
+    return WarpTypes(
+        scalar=scalar,
+        vec2=wp.types.vector(2, scalar),
+        vec3=wp.types.vector(3, scalar),
+        vec4=wp.types.vector(4, scalar),
+        mat22=wp.types.matrix((2, 2), scalar),
+        mat33=wp.types.matrix((3, 3), scalar),
+    )
+
+
+@dataclass(frozen=True)
+class Arg:
+    """How one torch tensor is passed to a kernel.
+
+    Attributes:
+        warp_dtype: The Warp element type (e.g. a vec3 type); the tensor's trailing dimensions
+            are consumed by it.
+        ndim: Number of array dimensions seen by the kernel.
+    """
+
+    warp_dtype: Any
+    ndim: int = 1
+
+
+@dataclass(frozen=True)
+class ElementKernel:
+    """A Warp kernel with the layout of its tensor inputs and outputs.
+
+    Attributes:
+        kernel: The Warp kernel; its parameters are the inputs, then the outputs, in order.
+        inputs: Layout of each input (``None`` for a Python scalar passed by value).
+        outputs: Layout of each output.
+    """
+
+    kernel: Any
+    inputs: tuple[Arg | None, ...]
+    outputs: tuple[Arg, ...]
+
+
+def _to_warp(tensor: torch.Tensor, arg: Arg) -> Any:
+    return wp.from_torch(tensor.contiguous(), dtype=arg.warp_dtype)
+
+
+def _launch(spec: ElementKernel, dim: int, inputs: Sequence[Any], outputs: Sequence[torch.Tensor], **adjoint: Any) -> None:
+    device = wp.device_from_torch(outputs[0].device)
+    wp_inputs = [x if a is None else _to_warp(x, a) for x, a in zip(inputs, spec.inputs)]
+    wp_outputs = [_to_warp(y, a) for y, a in zip(outputs, spec.outputs)]
+    if adjoint:
+        adj_in = [
+            (0 if a is None else None) if g is None else _to_warp(g, a)
+            for g, a in zip(adjoint["adj_inputs"], spec.inputs)
+        ]
+        adj_out = [_to_warp(g, a) for g, a in zip(adjoint["adj_outputs"], spec.outputs)]
+        wp.launch(
+            spec.kernel, dim=dim, inputs=wp_inputs, outputs=wp_outputs, adj_inputs=adj_in,
+            adj_outputs=adj_out, adjoint=True, device=device,
+        )
+    else:
+        wp.launch(spec.kernel, dim=dim, inputs=wp_inputs, outputs=wp_outputs, device=device)
+
+
+class _ElementKernelFunction(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, spec, dim, output_shapes, *inputs):  # type: ignore[override]
+        ref = next(x for x in inputs if isinstance(x, torch.Tensor) and x.is_floating_point())
+        outputs = [torch.empty(s, dtype=ref.dtype, device=ref.device) for s in output_shapes]
+        _launch(spec, dim, inputs, outputs)
+        ctx.spec, ctx.dim, ctx.output_shapes = spec, dim, output_shapes
+        ctx.scalars = [None if isinstance(x, torch.Tensor) else x for x in inputs]
+        ctx.save_for_backward(*[x for x in inputs if isinstance(x, torch.Tensor)])
+        return tuple(outputs)
+
+    # The adjoint of an element kernel is Warp's reverse-mode replay of the same kernel: given
+    # ∂L/∂(outputs) it accumulates ∂L/∂(inputs) = Σ (∂outputs/∂inputs)ᵀ ∂L/∂(outputs), exactly
+    # (no approximation of the matrix blocks: their own dependence on x and on the tables is
+    # differentiated too).
+    @staticmethod
+    def backward(ctx, *grad_outputs):  # type: ignore[override]
+        saved = iter(ctx.saved_tensors)
+        inputs = [next(saved) if s is None else s for s in ctx.scalars]
+        adj_inputs = [
+            torch.zeros_like(x) if isinstance(x, torch.Tensor) and x.is_floating_point() and need else None
+            for x, need in zip(inputs, ctx.needs_input_grad[3:])
+        ]
+        ref = next(x for x in inputs if isinstance(x, torch.Tensor) and x.is_floating_point())
+        adj_outputs = [
+            torch.zeros(s, dtype=ref.dtype, device=ref.device) if g is None else g.contiguous()
+            for g, s in zip(grad_outputs, ctx.output_shapes)
+        ]
+        scratch = [torch.empty(s, dtype=ref.dtype, device=ref.device) for s in ctx.output_shapes]
+        _launch(ctx.spec, ctx.dim, inputs, scratch, adj_inputs=adj_inputs, adj_outputs=adj_outputs)
+        return (None, None, None, *adj_inputs)
+
+
+def element_kernel_apply(
+    spec: ElementKernel, dim: int, output_shapes: Sequence[tuple[int, ...]], *inputs: Any
+) -> tuple[torch.Tensor, ...]:
+    """Launch ``spec.kernel`` over ``dim`` elements as a differentiable torch operation.
+
+    Args:
+        spec: The kernel and its argument layout.
+        dim: Number of threads (elements).
+        output_shapes: Torch shapes of the outputs (trailing dims match the Warp types).
+        *inputs: Torch tensors (or Python scalars where the layout says ``None``).
+
+    Returns:
+        The output tensors.
+    """
+    return _ElementKernelFunction.apply(spec, dim, tuple(map(tuple, output_shapes)), *inputs)

@@ -1,0 +1,121 @@
+"""Discrete-shell bending on interior edges (DESIGN §2.1).
+
+Hinge ``(x0, x1, x2, x3)``: edge ``e = x1 − x0``, ``x2`` opposite in the first face (normal
+``nA = e × (x2 − x0)``), ``x3`` opposite in the second (``nB = (x3 − x0) × e``). The signed
+dihedral angle is ``θ = atan2(ê·(n̂A × n̂B), n̂A·n̂B)`` and its gradient the closed form of
+Bridson et al. 2003 ("Simulation of clothing with folds and wrinkles", §4):
+``∇θ = −(|e| a, |e| b, ...)`` with ``a = nA/|nA|²``, ``b = nB/|nB|²`` (sign fixed by our
+orientation of θ; checked against autograd in the tests).
+
+Energy ``E = ke l² (θ − θ̄)² / (8 (A0 + A1))`` with ``l`` the rest length and ``A0 + A1`` the
+rest areas; force ``−∂E/∂x`` with ``ke`` held at the current curvature; Gauss–Newton block
+``−ke l² / (4 (A0 + A1)) ∇θ ∇θᵀ``.
+"""
+
+from functools import lru_cache
+
+import torch
+import warp as wp
+
+from clothgrad.forces._warp import Arg, ElementKernel, element_kernel_apply, warp_types
+
+
+@lru_cache(maxsize=None)
+def _kernel(dtype: torch.dtype) -> ElementKernel:
+    T = warp_types(dtype)
+    scalar, vec3, mat33 = T.scalar, T.vec3, T.mat33
+    tenth = wp.constant(scalar(0.1))
+
+    @wp.func
+    def stiffness(table: wp.array2d(dtype=scalar), row: scalar, column: scalar):
+        r = wp.clamp(row, scalar(0.0), scalar(2.0))
+        c = wp.clamp(column, scalar(0.0), scalar(4.0))
+        r0 = wp.min(int(wp.floor(r)), 1)
+        c0 = wp.min(int(wp.floor(c)), 3)
+        tr = r - scalar(r0)
+        tc = c - scalar(c0)
+        value = (
+            (scalar(1.0) - tr) * (scalar(1.0) - tc) * table[r0, c0]
+            + (scalar(1.0) - tr) * tc * table[r0, c0 + 1]
+            + tr * (scalar(1.0) - tc) * table[r0 + 1, c0]
+            + tr * tc * table[r0 + 1, c0 + 1]
+        )
+        return wp.max(value, scalar(0.0))
+
+    @wp.kernel(module="unique")
+    def bending(
+        x: wp.array(dtype=vec3), hinges: wp.array2d(dtype=wp.int32), rest_length: wp.array(dtype=scalar),
+        rest_area: wp.array(dtype=scalar), rest_angle: wp.array(dtype=scalar), row: wp.array(dtype=scalar),
+        table: wp.array2d(dtype=scalar), signed_curvature: int,
+        force: wp.array(dtype=vec3), jac: wp.array(dtype=mat33),
+    ):
+        h = wp.tid()
+        x0 = x[hinges[h, 0]]
+        x1 = x[hinges[h, 1]]
+        x2 = x[hinges[h, 2]]
+        x3 = x[hinges[h, 3]]
+        e = x1 - x0
+        na = wp.cross(e, x2 - x0)
+        nb = wp.cross(x3 - x0, e)
+        na2 = wp.dot(na, na)
+        nb2 = wp.dot(nb, nb)
+        grads = wp.matrix(shape=(4, 3), dtype=scalar)
+        theta = scalar(0.0)
+        if na2 > scalar(0.0) and nb2 > scalar(0.0):
+            elen = wp.length(e)
+            ehat = e / elen
+            ua = na / wp.sqrt(na2)
+            ub = nb / wp.sqrt(nb2)
+            theta = wp.atan2(wp.dot(wp.cross(ua, ub), ehat), wp.dot(ua, ub))
+            a = na / na2
+            b = nb / nb2
+            grads[0] = -(wp.dot(x2 - x1, ehat) * a + wp.dot(x3 - x1, ehat) * b)
+            grads[1] = wp.dot(x2 - x0, ehat) * a + wp.dot(x3 - x0, ehat) * b
+            grads[2] = -elen * a
+            grads[3] = -elen * b
+        curvature = wp.where(signed_curvature != 0, theta, wp.abs(theta))
+        length = rest_length[h]
+        area = rest_area[h]
+        ke = stiffness(table, row[h], tenth * curvature * length / area)
+        c = ke * length * length / (scalar(4.0) * area)
+        for i in range(4):
+            force[4 * h + i] = -c * (theta - rest_angle[h]) * grads[i]
+            for j in range(4):
+                jac[16 * h + 4 * i + j] = -c * wp.outer(grads[i], grads[j])
+
+    inputs = (Arg(vec3), Arg(wp.int32, 2), Arg(scalar), Arg(scalar), Arg(scalar), Arg(scalar), Arg(scalar, 2), None)
+    return ElementKernel(bending, inputs, (Arg(vec3), Arg(mat33)))
+
+
+def bending_forces(
+    x: torch.Tensor,
+    hinges: torch.Tensor,
+    rest_length: torch.Tensor,
+    rest_area: torch.Tensor,
+    rest_angle: torch.Tensor,
+    row: torch.Tensor,
+    table: torch.Tensor,
+    *,
+    signed_curvature: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-hinge bending forces and Gauss–Newton blocks, differentiable in ``x`` and ``table``.
+
+    Args:
+        x: Vertex positions [m], [V, 3].
+        hinges: ``(x0, x1, x2, x3)`` vertex indices per interior edge, int32 [H, 4].
+        rest_length: Material-space edge lengths [m], [H].
+        rest_area: Sum of the two faces' material areas [m²], [H].
+        rest_angle: Rest dihedral angles [rad], [H].
+        row: Row coordinate of the bending table (edge direction / 45°), [H].
+        table: Bending table [N·m], [3, 5].
+        signed_curvature: Look up the stiffness at the signed angle (DiffSim) instead of |θ|.
+
+    Returns:
+        ``(force [H, 4, 3], jacobian [H, 4, 4, 3, 3])`` in N and N/m.
+    """
+    count = hinges.shape[0]
+    force, jac = element_kernel_apply(
+        _kernel(x.dtype), count, [(4 * count, 3), (16 * count, 3, 3)],
+        x, hinges, rest_length, rest_area, rest_angle, row, table, int(signed_curvature),
+    )
+    return force.view(count, 4, 3), jac.view(count, 4, 4, 3, 3)

@@ -1,0 +1,22 @@
+"""Triangle meshes on the host (NumPy): the container, file I/O, grids, topology, validation."""
+
+from clothgrad.mesh.grid import grid_mesh
+from clothgrad.mesh.io import read_mesh, write_mesh
+from clothgrad.mesh.obj import read_obj, write_obj
+from clothgrad.mesh.ply import read_ply, write_ply
+from clothgrad.mesh.topology import MeshTopology, build_topology, validate_mesh
+from clothgrad.mesh.trimesh import TriMesh
+
+__all__ = [
+    "MeshTopology",
+    "TriMesh",
+    "build_topology",
+    "grid_mesh",
+    "read_mesh",
+    "read_obj",
+    "read_ply",
+    "validate_mesh",
+    "write_mesh",
+    "write_obj",
+    "write_ply",
+]

@@ -1,0 +1,279 @@
+"""The torch-facing simulator: ``step`` and ``rollout``, differentiable in every tensor input."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Literal, Union
+
+import torch
+from torch.utils.checkpoint import checkpoint
+
+from clothgrad.errors import SimulationError
+from clothgrad.model import Model
+from clothgrad.scene.spec import Scene
+from clothgrad.solver.implicit_euler import StepInputs, implicit_euler_step
+from clothgrad.state import PARAM_SHAPES, Params, State
+from clothgrad.validation import check_tensor
+
+ForceSchedule = Union[torch.Tensor, Callable[[int, State], torch.Tensor], None]
+TargetSchedule = Union[torch.Tensor, Callable[[int], torch.Tensor], None]
+
+
+class Simulator:
+    """A differentiable cloth simulator for one scene.
+
+    Builds the static data once (topology, rest shape, masses, block pattern, kernels); ``step``
+    maps a ``State`` to the next, ``rollout`` runs many steps. Gradients flow to the initial
+    state, every ``Params`` field, control forces and handle targets.
+
+    Args:
+        scene: The scene (``clothgrad.load_scene``).
+        dtype: ``torch.float64`` (default; needed for gradient checks) or ``torch.float32``.
+        device: Torch device of all tensors.
+        max_speed: A vertex faster than this [m/s] counts as a blow-up.
+        collision_backward: Backward mode of the collision response (``"qr"`` or ``"kkt"``).
+    """
+
+    def __init__(
+        self,
+        scene: Scene,
+        *,
+        dtype: torch.dtype = torch.float64,
+        device: str | torch.device = "cpu",
+        max_speed: float = 1e3,
+        collision_backward: Literal["qr", "kkt"] = "qr",
+    ):
+        if not isinstance(scene, Scene):
+            raise TypeError(f"scene must be a clothgrad Scene (see clothgrad.load_scene), got {type(scene).__name__}")
+        if dtype not in (torch.float32, torch.float64):
+            raise TypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        if not (scene.dt > 0):
+            raise ValueError(f"scene {scene.name}: time step must be positive, got dt={scene.dt}")
+        if not (max_speed > 0):
+            raise ValueError(f"max_speed must be positive, got {max_speed}")
+        if collision_backward not in ("qr", "kkt"):
+            raise ValueError(f"collision_backward must be 'qr' or 'kkt', got {collision_backward!r}")
+        self.scene = scene
+        self.dtype = dtype
+        self.device = torch.device(device)
+        self.max_speed = float(max_speed)
+        self.collision_backward = collision_backward
+        self.model = Model(scene, dtype=dtype, device=self.device)
+
+    # ----------------------------------------------------------------------------- properties
+    @property
+    def num_vertices(self) -> int:
+        """Number of cloth vertices V."""
+        return self.model.vertex_count
+
+    @property
+    def faces(self) -> torch.Tensor:
+        """Cloth faces, int64 [F, 3]."""
+        return self.model.face_indices
+
+    @property
+    def dt(self) -> float:
+        """Time step [s]."""
+        return self.scene.dt
+
+    @property
+    def handle_nodes(self) -> torch.Tensor:
+        """Vertices held by handles, int64 [N] (the rows of ``handle_targets``)."""
+        return self.model.handle_nodes
+
+    @property
+    def params(self) -> Params:
+        """A fresh copy of the scene's parameters (same as ``default_params()``)."""
+        return self.default_params()
+
+    def default_params(self) -> Params:
+        """The scene's parameters as new tensors (safe to modify or ``requires_grad_``)."""
+        m, s = self.model.material, self.scene
+        values = {
+            "density": m.density,
+            "stretching": m.stretching,
+            "bending": m.bending,
+            "wind_velocity": s.wind.velocity,
+            "gravity": s.gravity,
+            "wind_density": s.wind.density,
+            "wind_drag": s.wind.drag,
+            "damping": m.damping,
+        }
+        return Params(**{k: torch.tensor(v, dtype=self.dtype, device=self.device) for k, v in values.items()})
+
+    def initial_state(self) -> State:
+        """The scene's initial state (new tensors): positions [m] and velocities [m/s], [V, 3]."""
+        return State(x=self.model.initial_x.clone(), v=self.model.initial_v.clone(), step=0)
+
+    def handle_targets(self, step: int) -> torch.Tensor:
+        """Scripted handle targets [m], [N, 3], for the step starting at ``step · dt``."""
+        return self.model.handle_targets((step + 1) * self.dt)
+
+    # ---------------------------------------------------------------------------- simulation
+    def step(
+        self,
+        state: State,
+        *,
+        params: Params | None = None,
+        forces: torch.Tensor | None = None,
+        handle_targets: torch.Tensor | None = None,
+    ) -> State:
+        """Advance one time step.
+
+        Args:
+            state: Current state; ``state.step`` selects the handle schedule.
+            params: Parameters (default: the scene's).
+            forces: External control force per vertex [N], [V, 3].
+            handle_targets: Handle target positions [m], [N, 3] (default: scripted, evaluated
+                at the end of the step).
+
+        Returns:
+            The next state.
+
+        Raises:
+            SimulationError: Non-finite or runaway result (with the step number).
+        """
+        params = self._checked_params(params)
+        self._check_state(state)
+        return self._step(state, params, forces, handle_targets)
+
+    def rollout(
+        self,
+        num_steps: int,
+        *,
+        state: State | None = None,
+        params: Params | None = None,
+        forces: ForceSchedule = None,
+        handle_targets: TargetSchedule = None,
+        checkpoint_every: int | None = None,
+    ) -> torch.Tensor:
+        """Run ``num_steps`` steps and return every position.
+
+        Args:
+            num_steps: Number of steps T (>= 0).
+            state: Start state (default: ``initial_state()``).
+            params: Parameters (default: the scene's).
+            forces: Control forces [N]: a tensor [T, V, 3], or a callable
+                ``(step, state) -> [V, 3]`` (e.g. a policy), or ``None``.
+            handle_targets: Handle targets [m]: a tensor [T, N, 3], a callable
+                ``step -> [N, 3]``, or ``None`` for the scripted motion.
+            checkpoint_every: Store only every K-th state for backward and recompute the
+                steps between (memory grows with T / K + K instead of T).
+
+        Returns:
+            Positions [m], [T + 1, V, 3] (index 0 is the start state).
+        """
+        if not isinstance(num_steps, int) or num_steps < 0:
+            raise ValueError(f"num_steps must be a non-negative int, got {num_steps!r}")
+        if checkpoint_every is not None and (not isinstance(checkpoint_every, int) or checkpoint_every < 1):
+            raise ValueError(f"checkpoint_every must be a positive int, got {checkpoint_every!r}")
+        params = self._checked_params(params)
+        state = self.initial_state() if state is None else state
+        self._check_state(state)
+        if isinstance(forces, torch.Tensor):
+            check_tensor("forces", forces, (num_steps, self.num_vertices, 3), dtype=self.dtype, device=self.device)
+        if isinstance(handle_targets, torch.Tensor):
+            shape = (num_steps, self.model.handle_count, 3)
+            check_tensor("handle_targets", handle_targets, shape, dtype=self.dtype, device=self.device)
+
+        positions = [state.x]
+        segment = checkpoint_every or num_steps
+        done = 0
+        while done < num_steps:
+            count = min(segment, num_steps - done)
+            run = _Segment(self, done, count, forces, handle_targets, state.step)
+            if checkpoint_every is None:
+                xs, v = run(state.x, state.v, *params.tensors())
+            else:
+                xs, v = checkpoint(run, state.x, state.v, *params.tensors(), use_reentrant=False)
+            positions.extend(xs.unbind(0))
+            state = State(x=xs[-1], v=v, step=state.step + count)
+            done += count
+        return torch.stack(positions)
+
+    # ------------------------------------------------------------------------------ internals
+    def _step(
+        self, state: State, params: Params, forces: torch.Tensor | None, handle_targets: torch.Tensor | None
+    ) -> State:
+        n = state.step
+        if forces is not None:
+            check_tensor("forces", forces, (self.num_vertices, 3), dtype=self.dtype, device=self.device)
+        if handle_targets is None:
+            handle_targets = self.handle_targets(n)
+        else:
+            shape = (self.model.handle_count, 3)
+            check_tensor("handle_targets", handle_targets, shape, dtype=self.dtype, device=self.device)
+        inputs = StepInputs(
+            dt=self.dt,
+            forces=forces,
+            handle_targets=handle_targets,
+            handle_weights=self.model.handle_weights(n * self.dt),
+        )
+        try:
+            x, v = implicit_euler_step(self.model, state.x, state.v, params, inputs)
+        except FloatingPointError as error:
+            raise SimulationError(n, str(error)) from error
+        self._check_blow_up(n, x, v)
+        return State(x=x, v=v, step=n + 1)
+
+    def _check_blow_up(self, step: int, x: torch.Tensor, v: torch.Tensor) -> None:
+        if not bool(torch.isfinite(x).all() and torch.isfinite(v).all()):
+            raise SimulationError(step, "non-finite positions or velocities")
+        speed = float(v.detach().norm(dim=1).max()) if v.shape[0] else 0.0
+        if speed > self.max_speed:
+            raise SimulationError(step, f"runaway velocity {speed:.3g} m/s > max_speed {self.max_speed:.3g} m/s")
+
+    def _check_state(self, state: State) -> None:
+        if not isinstance(state, State):
+            raise TypeError(f"state must be a clothgrad State, got {type(state).__name__}")
+        shape = (self.num_vertices, 3)
+        check_tensor("state.x", state.x, shape, dtype=self.dtype, device=self.device)
+        check_tensor("state.v", state.v, shape, dtype=self.dtype, device=self.device)
+
+    def _checked_params(self, params: Params | None) -> Params:
+        if params is None:
+            return self.default_params()
+        if not isinstance(params, Params):
+            raise TypeError(f"params must be clothgrad Params, got {type(params).__name__}")
+        for field in dataclasses.fields(params):
+            value = getattr(params, field.name)
+            check_tensor(f"params.{field.name}", value, PARAM_SHAPES[field.name], dtype=self.dtype, device=self.device)
+        if not bool(params.density > 0):
+            raise ValueError(f"params.density must be positive, got {float(params.density)} kg/m^2")
+        if bool((params.stretching[:, [0, 2]] < 0).any()):
+            raise ValueError("params.stretching: the stretch moduli k0 and k2 (columns 0 and 2) must be >= 0")
+        if bool((params.bending < 0).any()):
+            raise ValueError("params.bending: bending stiffness entries must be >= 0")
+        for name in ("wind_density", "wind_drag", "damping"):
+            if bool(getattr(params, name) < 0):
+                raise ValueError(f"params.{name} must be >= 0, got {float(getattr(params, name))}")
+        return params
+
+
+class _Segment:
+    """A run of consecutive steps as a function of tensors (what checkpointing recomputes).
+
+    ``offset`` indexes the rollout's schedules (forces, targets); ``start`` is the absolute step
+    count of the segment's first state.
+    """
+
+    def __init__(self, sim: Simulator, offset: int, count: int, forces: ForceSchedule, targets: TargetSchedule, start: int):
+        self.sim, self.offset, self.count = sim, offset, count
+        self.forces, self.targets, self.start = forces, targets, start
+
+    def __call__(self, x: torch.Tensor, v: torch.Tensor, *param_tensors: torch.Tensor):
+        params = Params.from_tensors(param_tensors)
+        state = State(x=x, v=v, step=self.start)
+        xs = []
+        for k in range(self.offset, self.offset + self.count):
+            if callable(self.forces):
+                f = self.forces(k, state)
+            else:
+                f = None if self.forces is None else self.forces[k]
+            if callable(self.targets):
+                t = self.targets(k)
+            else:
+                t = None if self.targets is None else self.targets[k]
+            state = self.sim._step(state, params, f, t)
+            xs.append(state.x)
+        return torch.stack(xs), state.v

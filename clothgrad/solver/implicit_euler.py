@@ -1,0 +1,97 @@
+"""One linearised backward-Euler step (Baraff–Witkin; DESIGN §2.2).
+
+``A Δv = b`` with ``A = M − h ∂f/∂v − h² ∂f/∂x`` and ``b = h (f + h ∂f/∂x v)``; then
+``v⁺ = v + Δv`` and ``x⁺ = x + h v⁺``. Every quantity is a differentiable torch expression of
+``x``, ``v``, the parameters, control forces and handle targets; the element kernels and the
+linear solve carry their own exact adjoints.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from clothgrad.forces.bending import bending_forces
+from clothgrad.forces.damping import damping_forces
+from clothgrad.forces.gravity import gravity_forces
+from clothgrad.forces.handles import handle_forces
+from clothgrad.forces.stretching import stretching_forces
+from clothgrad.forces.wind import wind_forces
+from clothgrad.model import Model
+from clothgrad.solver.blocks import block_matvec, scatter_blocks, scatter_vectors
+from clothgrad.solver.linear import block_solve
+from clothgrad.state import Params
+
+
+@dataclass
+class StepInputs:
+    """Per-step inputs besides the state and parameters.
+
+    Attributes:
+        dt: Time step h [s].
+        forces: External control forces [N], [V, 3], or ``None``.
+        handle_targets: Handle targets [m], [N, 3].
+        handle_weights: Handle schedule weights in [0, 1], [N].
+    """
+
+    dt: float
+    forces: torch.Tensor | None
+    handle_targets: torch.Tensor
+    handle_weights: torch.Tensor
+
+
+def implicit_euler_step(
+    model: Model, x: torch.Tensor, v: torch.Tensor, params: Params, inputs: StepInputs
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Advance positions [m] and velocities [m/s] ([V, 3] each) by one step.
+
+    Returns:
+        ``(x⁺, v⁺)``, each [V, 3].
+    """
+    h = inputs.dt
+    scene = model.scene
+    vertex_count = model.vertex_count
+    block_count = model.pattern.block_count
+    rows, cols = model.block_rows, model.block_cols
+
+    stretch_f, stretch_j = stretching_forces(
+        x, model.face_indices_i32, model.face_weight_u, model.face_weight_v, model.face_area,
+        params.stretching, tabulated=scene.stretching_lookup == "tabulated",
+    )
+    bend_f, bend_j = bending_forces(
+        x, model.hinge_indices, model.hinge_rest_length, model.hinge_rest_area, model.hinge_rest_angle,
+        model.hinge_row, params.bending, signed_curvature=scene.bending_lookup == "unfolded",
+    )
+    wind_f, wind_j = wind_forces(
+        x, v, model.face_indices_i32, model.face_area, params.wind_velocity, params.wind_density,
+        params.wind_drag, with_jacobian=scene.wind_jacobian,
+    )
+
+    force = scatter_vectors(vertex_count, model.face_indices, stretch_f + wind_f)
+    force = scatter_vectors(vertex_count, model.hinge_indices_i64, bend_f, out=force)
+    jx = scatter_blocks(block_count, model.face_blocks, stretch_j)
+    jx = scatter_blocks(block_count, model.hinge_blocks, bend_j, out=jx)
+    damp_f, jv = damping_forces(jx, rows, cols, v, params.damping)
+    force = force + damp_f
+    if scene.wind_jacobian:
+        jv = scatter_blocks(block_count, model.face_blocks, wind_j, out=jv)
+
+    mass = params.density * model.vertex_area
+    force = force + gravity_forces(mass, params.gravity)
+    if model.handle_count:
+        stiffness = scene.magic.handle_stiffness * inputs.handle_weights
+        handle_f, handle_c = handle_forces(x, model.handle_nodes, inputs.handle_targets, stiffness)
+        force = force.index_add(0, model.handle_nodes, handle_f)
+        eye = torch.eye(3, dtype=x.dtype, device=x.device)
+        jx = jx.index_add(0, model.diagonal_blocks[model.handle_nodes], handle_c[:, None, None] * eye)
+    if inputs.forces is not None:
+        force = force + inputs.forces
+
+    eye = torch.eye(3, dtype=x.dtype, device=x.device)
+    matrix = -h * jv - (h * h) * jx
+    matrix = matrix.index_add(0, model.diagonal_blocks, mass[:, None, None] * eye)
+    rhs = h * (force + h * block_matvec(jx, rows, cols, v))
+    dv = block_solve(matrix, rhs, model.pattern)
+    v_next = v + dv
+    return x + h * v_next, v_next
