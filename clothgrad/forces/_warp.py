@@ -78,7 +78,7 @@ class ElementKernel:
 
 
 def _to_warp(tensor: torch.Tensor, arg: Arg) -> Any:
-    return wp.from_torch(tensor.contiguous(), dtype=arg.warp_dtype)
+    return wp.from_torch(tensor.detach().contiguous(), dtype=arg.warp_dtype)
 
 
 def _launch(spec: ElementKernel, dim: int, inputs: Sequence[Any], outputs: Sequence[torch.Tensor], **adjoint: Any) -> None:

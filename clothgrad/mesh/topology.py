@@ -279,8 +279,8 @@ def _check_array(
         got = f"{array.dtype} {list(array.shape)}" if isinstance(array, np.ndarray) else type(array)
         row_text = "N" if rows is None else str(rows)
         raise ValueError(
-            f"{name}: {label} must be a NumPy {np.dtype(dtype)} array of shape [{row_text}, {columns}], "
-            f"got {got}"
+            f"{name}: {label} must be a NumPy {np.dtype(dtype)} array of shape "
+            f"[{row_text}, {columns}], got {got}"
         )
 
 
@@ -334,16 +334,20 @@ def _check_manifold(faces: np.ndarray, table: _EdgeTable, name: str) -> None:
     if not crowded.size:
         return
     first = table.first_half_edge[crowded[:_SHOWN]]
+    starts, ends = _half_edge_start(faces, first).tolist(), _half_edge_end(faces, first).tolist()
     descriptions = [
-        f"edge ({start}, {end}) in faces {(np.flatnonzero(table.half_edge_edge == edge) // 3).tolist()}"
-        for edge, start, end in zip(
-            crowded, _half_edge_start(faces, first).tolist(), _half_edge_end(faces, first).tolist()
-        )
+        f"edge ({start}, {end}) in faces {_faces_on_edge(table, edge)}"
+        for edge, start, end in zip(crowded, starts, ends)
     ]
     raise ValueError(
         f"{name}: non-manifold edges (more than two faces): {'; '.join(descriptions)}"
         f"{_more(crowded.size)}"
     )
+
+
+def _faces_on_edge(table: _EdgeTable, edge: int) -> list[int]:
+    """The faces containing ``edge``, in file order."""
+    return (np.flatnonzero(table.half_edge_edge == edge) // 3).tolist()
 
 
 def _check_orientation(faces: np.ndarray, table: _EdgeTable, name: str) -> None:
@@ -376,4 +380,6 @@ def _check_referenced(mesh: TriMesh) -> None:
     used[mesh.faces.reshape(-1)] = True
     unused = np.flatnonzero(~used)
     if unused.size:
-        raise ValueError(f"{mesh.name}: unreferenced vertices (no face uses them): {_listing(unused)}")
+        raise ValueError(
+            f"{mesh.name}: unreferenced vertices (no face uses them): {_listing(unused)}"
+        )

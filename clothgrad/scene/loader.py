@@ -64,7 +64,7 @@ from clothgrad.scene.spec import (
 )
 
 DATA_DIR = Path(__file__).resolve().parent.parent / "data"
-"""The package data folder, the last place relative file names are looked up."""
+"""The package data folder, searched after the scene file's folder (module docstring)."""
 
 DISABLE_MODULES = (
     "proximity", "physics", "strainlimiting", "collision", "remeshing", "separation",
@@ -113,6 +113,11 @@ def load_scene_file(
             ``dt`` is given too), ``gravity`` [m/s², 3], ``wind_velocity`` [m/s, 3], ``material``
             (a built-in name or a material file replacing every cloth's ``data``; the scene's
             multipliers and ``thicken`` still apply).
+
+    Missing keys take ARCSim's defaults: ``frame_steps`` 1, ``end_time`` ∞, gravity 0 (not
+    −9.8), wind velocity 0 with density 1 and drag 0, friction 0.6 / 0.3, ``magic``
+    repulsion 1e-3 m, projection 0.1 × repulsion, collision stiffness 1e9, handle stiffness
+    1e3 N/m. Mesh velocities (``nv`` lines) are kept, as DiffSim does.
 
     Returns:
         The scene, all values SI, multipliers applied (``Scene.name`` is the path).

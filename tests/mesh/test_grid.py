@@ -18,7 +18,7 @@ def signed_areas(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
 @pytest.mark.parametrize("diagonal", DIAGONALS)
 @pytest.mark.parametrize(("nx", "ny"), [(1, 1), (3, 2), (16, 16)])
 def test_counts_area_and_orientation(nx, ny, diagonal):
-    """(nx+1)(ny+1) vertices, 2 nx ny faces, total area width·height, all faces counter-clockwise."""
+    """(nx+1)(ny+1) vertices, 2 nx ny faces, total area width·height, all counter-clockwise."""
     width, height = 0.7, 1.3
     mesh = grid_mesh(nx, ny, width=width, height=height, diagonal=diagonal)
     assert mesh.vertex_count == (nx + 1) * (ny + 1)

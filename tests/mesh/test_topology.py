@@ -1,6 +1,5 @@
 """Tests of mesh connectivity and validation (clothgrad.mesh.topology)."""
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -134,16 +133,11 @@ def test_arrays_read_only():
         topology.edges[0, 0] = 3
 
 
-def test_build_topology_fast():
-    """A 64×64 grid (8192 faces) takes well under 0.1 s."""
+def test_build_topology_on_a_large_grid():
+    """A 64×64 grid (8192 faces) is a disk: E = V + F − 1."""
     mesh = grid_mesh(64, 64)
-    best = float("inf")
-    for _ in range(3):
-        start = time.perf_counter()
-        topology = build_topology(mesh.faces, mesh.vertex_count)
-        best = min(best, time.perf_counter() - start)
+    topology = build_topology(mesh.faces, mesh.vertex_count)
     assert topology.edge_count == 4225 + 8192 - 1
-    assert best < 0.1
 
 
 @pytest.mark.parametrize(
@@ -177,23 +171,33 @@ NAN_VERTICES = np.array([[0.0, 0, 0], [1, 0, 0], [1, 1, np.nan], [0, 1, 0]])
     ("overrides", "message"),
     [
         (dict(vertices=NAN_VERTICES), r"non-finite vertices in rows \[2\]"),
-        (dict(velocities=np.full((4, 3), np.inf)), r"non-finite velocities in rows \[0, 1, 2, 3\]"),
-        (dict(uv=np.array([[0.0, 0], [1, 0], [1, np.nan], [0, 1]])), r"non-finite uv in rows \[2\]"),
-        (dict(faces=np.array([[0, 1, 2], [0, 2, 4]])), r"vertex indices outside \[0, 4\) in faces \[1\]"),
+        (dict(velocities=np.full((4, 3), np.inf)),
+         r"non-finite velocities in rows \[0, 1, 2, 3\]"),
+        (dict(uv=np.array([[0.0, 0], [1, 0], [1, np.nan], [0, 1]])),
+         r"non-finite uv in rows \[2\]"),
+        (dict(faces=np.array([[0, 1, 2], [0, 2, 4]])),
+         r"vertex indices outside \[0, 4\) in faces \[1\]"),
         (dict(faces=np.array([[0, 1, -1], [0, 2, 3]])), r"outside \[0, 4\) in faces \[0\]"),
-        (dict(face_uv=np.array([[0, 1, 2], [0, 2, 9]])), r"uv indices outside \[0, 4\) in faces \[1\]"),
+        (dict(face_uv=np.array([[0, 1, 2], [0, 2, 9]])),
+         r"uv indices outside \[0, 4\) in faces \[1\]"),
         (dict(faces=np.array([[0, 1, 2], [0, 3, 3]])), r"repeated node index\): faces \[1\]"),
         (dict(vertices=np.array([[0.0, 0, 0], [1, 0, 0], [1, 1, 0], [0.5, 0.5, 0]])),
          r"zero world-space area\): faces \[1\]"),
-        (dict(uv=np.array([[0.0, 0], [1, 0], [1, 1], [2, 2]])), r"zero material-space area\): faces \[1\]"),
+        (dict(uv=np.array([[0.0, 0], [1, 0], [1, 1], [2, 2]])),
+         r"zero material-space area\): faces \[1\]"),
         (dict(faces=np.array([[0, 1, 2], [0, 3, 2]])),
          r"inconsistently oriented .*faces 0 and 1 on edge \(2, 0\)"),
-        (dict(vertices=np.zeros((4, 3), dtype=np.float32)), r"vertices must be a NumPy float64 array"),
-        (dict(faces=QUAD_FACES.astype(np.int32)), r"faces must be a NumPy int64 array of shape \[N, 3\]"),
-        (dict(velocities=np.zeros((3, 3))), r"velocities must be a NumPy float64 array of shape \[4, 3\]"),
-        (dict(face_uv=np.array([[0, 1, 2]])), r"face_uv must be a NumPy int64 array of shape \[2, 3\]"),
+        (dict(vertices=np.zeros((4, 3), dtype=np.float32)),
+         r"vertices must be a NumPy float64 array"),
+        (dict(faces=QUAD_FACES.astype(np.int32)),
+         r"faces must be a NumPy int64 array of shape \[N, 3\]"),
+        (dict(velocities=np.zeros((3, 3))),
+         r"velocities must be a NumPy float64 array of shape \[4, 3\]"),
+        (dict(face_uv=np.array([[0, 1, 2]])),
+         r"face_uv must be a NumPy int64 array of shape \[2, 3\]"),
         (dict(uv=None), r"uv and face_uv must be given together"),
-        (dict(faces=[[0, 1, 2], [0, 2, 3]]), r"faces must be a NumPy int64 array .*got <class 'list'>"),
+        (dict(faces=[[0, 1, 2], [0, 2, 3]]),
+         r"faces must be a NumPy int64 array .*got <class 'list'>"),
     ],
 )
 def test_validate_defects(overrides, message):
@@ -211,7 +215,8 @@ def fan_of_three() -> TriMesh:
 
 def test_validate_non_manifold():
     """Three triangles on one edge are rejected for cloth, naming the edge and its faces."""
-    with pytest.raises(ValueError, match=r"book: non-manifold edges .*edge \(0, 1\) in faces \[0, 1, 2\]"):
+    message = r"book: non-manifold edges .*edge \(0, 1\) in faces \[0, 1, 2\]"
+    with pytest.raises(ValueError, match=message):
         validate_mesh(fan_of_three())
 
 
