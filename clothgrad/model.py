@@ -14,6 +14,7 @@ import torch
 from clothgrad.materials.lookup import fold_direction
 from clothgrad.mesh import TriMesh, build_topology, validate_mesh
 from clothgrad.scene.spec import HandleSpec, MaterialSpec, ObstacleSpec, Scene
+from clothgrad.solver.blocks import Scatter
 
 
 @dataclass(frozen=True)
@@ -110,6 +111,10 @@ class Model:
             [m], [N, 3].
         pattern: Block pattern of the implicit matrix (faces, hinges, diagonal).
         face_blocks, hinge_blocks, diagonal_blocks: Pattern block of each element pair.
+        element_vertex_scatter: Sums per-corner face forces [3F] then hinge forces [4H] into
+            vertices; ``element_block_scatter`` sums face [9F] then hinge [16H] blocks into the
+            pattern; ``face_block_scatter`` face blocks only; ``block_row_scatter`` sums over
+            block rows (for mat-vecs).
         material: The cloth material (all cloths must share one).
         initial_x, initial_v: Initial positions [m] and velocities [m/s], [V, 3].
         obstacles: Obstacle specifications (geometry for collisions).
@@ -186,6 +191,11 @@ class Model:
         self.face_blocks = to_device(index[:nf])
         self.hinge_blocks = to_device(index[nf : nf + nh])
         self.diagonal_blocks = to_device(index[nf + nh :])
+        element_vertices = np.concatenate([faces.reshape(-1), hinges.reshape(-1)])
+        self.element_vertex_scatter = Scatter(to_device(element_vertices), v)
+        self.element_block_scatter = Scatter(to_device(index[: nf + nh]), pattern.block_count)
+        self.face_block_scatter = Scatter(self.face_blocks, pattern.block_count)
+        self.block_row_scatter = Scatter(self.block_rows, v)
 
     def _build_handles(self, handles: tuple[HandleSpec, ...], positions: np.ndarray) -> None:
         nodes = [np.asarray(h.nodes, dtype=np.int64).reshape(-1) for h in handles]

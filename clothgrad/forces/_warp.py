@@ -11,12 +11,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+import weakref
 from typing import Any, Sequence
+
 
 import torch
 import warp as wp
 
-wp.config.quiet = True
+wp.config.log_level = wp.LOG_WARNING
 wp.init()
 
 
@@ -81,9 +83,28 @@ def _to_warp(tensor: torch.Tensor, arg: Arg) -> Any:
     return wp.from_torch(tensor.detach().contiguous(), dtype=arg.warp_dtype)
 
 
+# Wrapping a tensor as a Warp array costs ~50 µs, as much as a small kernel. Inputs that do not
+# require grad (the model's rest data, index arrays) are wrapped once and reused while the
+# tensor lives and is not modified in place (its version counter is unchanged).
+_INPUT_ARRAYS: dict[int, tuple[Any, int, Any, Any]] = {}
+
+
+def _input_to_warp(tensor: torch.Tensor, arg: Arg) -> Any:
+    if tensor.requires_grad:
+        return _to_warp(tensor, arg)
+    key = id(tensor)
+    cached = _INPUT_ARRAYS.get(key)
+    if cached is not None and cached[0]() is tensor and cached[1] == tensor._version and cached[2] is arg.warp_dtype:
+        return cached[3]
+    array = _to_warp(tensor, arg)
+    alive = weakref.ref(tensor, lambda _, key=key: _INPUT_ARRAYS.pop(key, None))
+    _INPUT_ARRAYS[key] = (alive, tensor._version, arg.warp_dtype, array)
+    return array
+
+
 def _launch(spec: ElementKernel, dim: int, inputs: Sequence[Any], outputs: Sequence[torch.Tensor], **adjoint: Any) -> None:
     device = wp.device_from_torch(outputs[0].device)
-    wp_inputs = [x if a is None else _to_warp(x, a) for x, a in zip(inputs, spec.inputs)]
+    wp_inputs = [x if a is None else _input_to_warp(x, a) for x, a in zip(inputs, spec.inputs)]
     wp_outputs = [_to_warp(y, a) for y, a in zip(outputs, spec.outputs)]
     if adjoint:
         adj_in = [

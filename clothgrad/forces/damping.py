@@ -8,19 +8,19 @@ from __future__ import annotations
 
 import torch
 
-from clothgrad.solver.blocks import block_matvec
+from clothgrad.solver.blocks import Scatter, block_matvec
 
 
 def damping_forces(
-    internal_jacobian: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor, v: torch.Tensor, gamma: torch.Tensor
+    internal_jacobian: torch.Tensor, cols: torch.Tensor, row_scatter: Scatter, v: torch.Tensor, gamma: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Damping force [N] [V, 3] and velocity-Jacobian blocks [N·s/m] [B, 3, 3].
 
     Args:
         internal_jacobian: ``∂f/∂x`` blocks of the internal forces [N/m], [B, 3, 3].
-        rows, cols: Block coordinates, int64 [B].
+        cols: Block columns, int64 [B]; ``row_scatter`` sums over block rows.
         v: Vertex velocities [m/s], [V, 3].
         gamma: Damping coefficient γ [s], [].
     """
     jv = gamma * internal_jacobian
-    return block_matvec(jv, rows, cols, v), jv
+    return block_matvec(jv, cols, row_scatter, v), jv

@@ -1,25 +1,67 @@
-"""Block-sparse helpers in torch (differentiable): scatter element blocks, block mat-vec."""
+"""Block-sparse helpers in torch (differentiable): fixed-index scatter-sums and block mat-vecs.
+
+``torch.index_add`` is slow on CPU for the ~10⁴-row scatters of assembly (about 1 ms each at
+289 vertices); a precomputed 0/1 CSR matrix does the same sum about 9× faster, and the adjoint of
+a scatter-sum is a plain gather.
+"""
 
 from __future__ import annotations
+
+import warnings
 
 import torch
 
 
-def scatter_blocks(block_count: int, targets: torch.Tensor, blocks: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
-    """Sum element blocks [N, 3, 3] into ``block_count`` pattern blocks at ``targets`` [N]."""
-    if out is None:
-        out = blocks.new_zeros(block_count, 3, 3)
-    return out.index_add(0, targets, blocks.reshape(-1, 3, 3))
+class Scatter:
+    """Sums the rows of a [N, ...] tensor into [M, ...] by a fixed target index.
+
+    Args:
+        index: Target row of each source row, int64 [N], values in [0, M).
+        count: Number of target rows M.
+    """
+
+    def __init__(self, index: torch.Tensor, count: int):
+        index = index.reshape(-1)
+        n = index.shape[0]
+        order = torch.argsort(index, stable=True)
+        crow = torch.searchsorted(index[order], torch.arange(count + 1, device=index.device))
+        self.index = index
+        self.count = count
+        self._crow, self._col, self._n = crow, order, n
+        self._matrices: dict[torch.dtype, torch.Tensor] = {}
+
+    def _matrix(self, dtype: torch.dtype) -> torch.Tensor:
+        """The 0/1 CSR matrix [M, N] in ``dtype`` (built once per dtype)."""
+        if dtype not in self._matrices:
+            ones = torch.ones(self._n, dtype=dtype, device=self.index.device)
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+                self._matrices[dtype] = torch.sparse_csr_tensor(
+                    self._crow, self._col, ones, (self.count, self._n), check_invariants=False
+                )
+        return self._matrices[dtype]
+
+    def __call__(self, values: torch.Tensor) -> torch.Tensor:
+        """Scatter-sum ``values`` [N, ...] into [M, ...]."""
+        tail = values.shape[1:]
+        flat = _ScatterSum.apply(values.reshape(values.shape[0], -1), self)
+        return flat.reshape(self.count, *tail)
 
 
-def scatter_vectors(count: int, targets: torch.Tensor, values: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
-    """Sum per-element vectors [N, 3] into ``count`` vertices at ``targets`` [N]."""
-    if out is None:
-        out = values.new_zeros(count, 3)
-    return out.index_add(0, targets.reshape(-1), values.reshape(-1, 3))
+class _ScatterSum(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, values, scatter):  # type: ignore[override]
+        ctx.scatter = scatter
+        return scatter._matrix(values.dtype) @ values
+
+    # y_m = Σ_{n: index[n] = m} x_n, so ∂L/∂x_n = ∂L/∂y_{index[n]}: a gather.
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[override]
+        return grad[ctx.scatter.index], None
 
 
-def block_matvec(blocks: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """``y = A x`` for block-sparse A (blocks [B, 3, 3] at (rows, cols)) and x [V, 3]."""
-    products = torch.einsum("bij,bj->bi", blocks, x[cols])
-    return x.new_zeros(x.shape).index_add(0, rows, products)
+def block_matvec(blocks: torch.Tensor, cols: torch.Tensor, row_scatter: Scatter, x: torch.Tensor) -> torch.Tensor:
+    """``y = A x`` for block-sparse A (blocks [B, 3, 3] with block columns ``cols`` [B] and
+    ``row_scatter`` summing over block rows) and x [V, 3]."""
+    products = torch.bmm(blocks, x[cols].unsqueeze(-1)).squeeze(-1)
+    return row_scatter(products)

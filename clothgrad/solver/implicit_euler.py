@@ -19,7 +19,7 @@ from clothgrad.forces.handles import handle_forces
 from clothgrad.forces.stretching import stretching_forces
 from clothgrad.forces.wind import wind_forces
 from clothgrad.model import Model
-from clothgrad.solver.blocks import block_matvec, scatter_blocks, scatter_vectors
+from clothgrad.solver.blocks import block_matvec
 from clothgrad.solver.linear import block_solve
 from clothgrad.state import Params
 
@@ -51,9 +51,7 @@ def implicit_euler_step(
     """
     h = inputs.dt
     scene = model.scene
-    vertex_count = model.vertex_count
-    block_count = model.pattern.block_count
-    rows, cols = model.block_rows, model.block_cols
+    cols = model.block_cols
 
     stretch_f, stretch_j = stretching_forces(
         x, model.face_indices_i32, model.face_weight_u, model.face_weight_v, model.face_area,
@@ -68,14 +66,12 @@ def implicit_euler_step(
         params.wind_drag, with_jacobian=scene.wind_jacobian,
     )
 
-    force = scatter_vectors(vertex_count, model.face_indices, stretch_f + wind_f)
-    force = scatter_vectors(vertex_count, model.hinge_indices_i64, bend_f, out=force)
-    jx = scatter_blocks(block_count, model.face_blocks, stretch_j)
-    jx = scatter_blocks(block_count, model.hinge_blocks, bend_j, out=jx)
-    damp_f, jv = damping_forces(jx, rows, cols, v, params.damping)
+    force = model.element_vertex_scatter(torch.cat([(stretch_f + wind_f).reshape(-1, 3), bend_f.reshape(-1, 3)]))
+    jx = model.element_block_scatter(torch.cat([stretch_j.reshape(-1, 3, 3), bend_j.reshape(-1, 3, 3)]))
+    damp_f, jv = damping_forces(jx, cols, model.block_row_scatter, v, params.damping)
     force = force + damp_f
     if scene.wind_jacobian:
-        jv = scatter_blocks(block_count, model.face_blocks, wind_j, out=jv)
+        jv = jv + model.face_block_scatter(wind_j.reshape(-1, 3, 3))
 
     mass = params.density * model.vertex_area
     force = force + gravity_forces(mass, params.gravity)
@@ -91,7 +87,7 @@ def implicit_euler_step(
     eye = torch.eye(3, dtype=x.dtype, device=x.device)
     matrix = -h * jv - (h * h) * jx
     matrix = matrix.index_add(0, model.diagonal_blocks, mass[:, None, None] * eye)
-    rhs = h * (force + h * block_matvec(jx, rows, cols, v))
+    rhs = h * (force + h * block_matvec(jx, cols, model.block_row_scatter, v))
     dv = block_solve(matrix, rhs, model.pattern)
     v_next = v + dv
     return x + h * v_next, v_next

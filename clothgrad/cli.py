@@ -1,0 +1,235 @@
+"""The ``clothgrad`` command line: run scenes and benchmarks.
+
+Each subcommand is a pair of functions: ``_add_<name>`` declares its arguments on a subparser
+and sets ``run`` to ``_run_<name>``, which does the work and returns the exit code. Input
+errors (unknown scene, bad scene file, bad option) print one line to stderr and exit with
+code 2; a simulation blow-up exits with code 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from clothgrad import Scene, SimulationError, Simulator, load_scene, scene_names
+
+_MAX_DEFAULT_STEPS = 200
+_STEPS_WITHOUT_END_TIME = 50
+_MAX_VIDEO_FPS = 50.0
+
+
+class _InputError(Exception):
+    """A problem with the user's input, reported as one line and exit code 2."""
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Runs the command line.
+
+    Args:
+        argv: Arguments after the program name (default: ``sys.argv[1:]``).
+
+    Returns:
+        Exit code 0 on success (``SystemExit`` is raised for errors: code 2 for bad input,
+        1 for a failed simulation).
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    args.command_line = shlex.join(["clothgrad", *argv])
+    try:
+        return args.run(args)
+    except _InputError as error:
+        parser.exit(2, f"clothgrad: error: {error}\n")
+    except SimulationError as error:
+        parser.exit(1, f"clothgrad: {error}\n")
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="clothgrad", description="Differentiable cloth simulation: run scenes and benchmarks."
+    )
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_simulate(commands)
+    bench = commands.add_parser("bench", help="run a benchmark")
+    benchmarks = bench.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
+    _add_bench_physics(benchmarks)
+    return parser
+
+
+# ------------------------------------------------------------------------------- simulate
+def _add_simulate(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "simulate",
+        help="run a scene and write frames, a PNG strip, an MP4 and a summary",
+        description="Run a scene; write DIR/frames/frame_*.obj|ply, DIR/strip.png, "
+        "DIR/video.mp4 and DIR/summary.json.",
+    )
+    parser.add_argument(
+        "scene", metavar="SCENE",
+        help=f"a built-in scene ({', '.join(scene_names())}) or a JSON scene file",
+    )
+    parser.add_argument(
+        "--steps", type=_positive_int, default=None,
+        help=f"number of steps (default: the scene's duration, at most {_MAX_DEFAULT_STEPS}; "
+        f"{_STEPS_WITHOUT_END_TIME} without one)",
+    )
+    parser.add_argument(
+        "--out", type=Path, default=None, help="output folder (default: ./out/SCENE)"
+    )
+    parser.add_argument("--resolution", type=int, default=None, help="cloth resolution (pyramid)")
+    parser.add_argument("--material", default=None, help="a built-in material name or file")
+    parser.add_argument("--dialect", choices=("arcsim", "diffsim"), default=None)
+    parser.add_argument("--format", choices=("obj", "ply"), default="obj", help="frame files")
+    parser.add_argument("--no-video", action="store_true", help="do not write video.mp4")
+    parser.add_argument("--float32", action="store_true", help="simulate in float32")
+    parser.set_defaults(run=_run_simulate)
+
+
+def _run_simulate(args: argparse.Namespace) -> int:
+    from clothgrad.viz import render_strip, render_video, write_frames
+
+    scene = _load_scene(args)
+    sim = Simulator(scene, dtype=torch.float32 if args.float32 else torch.float64)
+    steps = args.steps if args.steps is not None else _default_steps(scene)
+    out = args.out if args.out is not None else Path("out") / scene.name
+    out.mkdir(parents=True, exist_ok=True)
+
+    start = time.perf_counter()
+    positions = _simulate(sim, steps)
+    wall_time_s = time.perf_counter() - start
+
+    faces = sim.faces
+    obstacles = _static_obstacles(scene)
+    mesh = sim.model.mesh if args.format == "obj" else None
+    write_frames(out / "frames", positions, faces, fmt=args.format, mesh=mesh)
+    render_strip(
+        out / "strip.png", positions, faces, obstacles=obstacles, title=scene.name, dt=sim.dt
+    )
+    if not args.no_video:
+        fps = min(_MAX_VIDEO_FPS, 1.0 / sim.dt)
+        render_video(out / "video.mp4", positions, faces, fps=fps, obstacles=obstacles, dt=sim.dt)
+    summary = _summary(scene, sim, positions, steps, wall_time_s)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    print(f"{scene.name}: {steps} steps in {wall_time_s:.2f} s; wrote {out}")
+    return 0
+
+
+def _load_scene(args: argparse.Namespace) -> Scene:
+    """The scene with the options the user gave; input errors become ``_InputError``."""
+    options = {
+        name: value
+        for name, value in (("resolution", args.resolution), ("material", args.material),
+                            ("dialect", args.dialect))
+        if value is not None
+    }
+    try:
+        return load_scene(args.scene, **options)
+    except (ValueError, TypeError, OSError) as error:
+        message = str(error)
+        if args.scene not in message:
+            message = f"scene {args.scene!r}: {message}"
+        raise _InputError(message) from error
+
+
+def _default_steps(scene: Scene) -> int:
+    """The scene's duration in steps, capped; a fixed count for scenes without an end."""
+    if scene.end_time == float("inf"):
+        return _STEPS_WITHOUT_END_TIME
+    return max(1, min(_MAX_DEFAULT_STEPS, round(scene.end_time / scene.dt)))
+
+
+def _simulate(sim: Simulator, steps: int) -> torch.Tensor:
+    """Positions [m], [steps + 1, V, 3], stepping with a progress bar (no autograd graph)."""
+    from tqdm import tqdm
+
+    state = sim.initial_state()
+    positions = [state.x]
+    with torch.no_grad():
+        for _ in tqdm(range(steps), desc=sim.scene.name, unit="step"):
+            state = sim.step(state)
+            positions.append(state.x)
+    return torch.stack(positions)
+
+
+def _static_obstacles(scene: Scene) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Each obstacle's rest mesh as ``(vertices [Vo, 3] m, faces [Fo, 3])``, posed at t = 0."""
+    obstacles = []
+    for obstacle in scene.obstacles:
+        vertices = obstacle.mesh.vertices
+        if obstacle.motion is not None:
+            vertices = obstacle.motion.transform_at(0.0).apply(vertices)
+        obstacles.append((vertices, obstacle.mesh.faces))
+    return obstacles
+
+
+def _summary(
+    scene: Scene, sim: Simulator, positions: torch.Tensor, steps: int, wall_time_s: float
+) -> dict:
+    """What ``summary.json`` holds (times in s, lengths in m)."""
+    final = positions[-1]
+    return {
+        "scene": scene.name,
+        "steps": steps,
+        "dt": sim.dt,
+        "vertices": sim.num_vertices,
+        "dtype": str(sim.dtype).removeprefix("torch."),
+        "wall_time_s": wall_time_s,
+        "final_bounding_box": {
+            "min": final.min(dim=0).values.tolist(),
+            "max": final.max(dim=0).values.tolist(),
+        },
+    }
+
+
+# ---------------------------------------------------------------------------- bench physics
+def _add_bench_physics(benchmarks: argparse._SubParsersAction) -> None:
+    parser = benchmarks.add_parser(
+        "physics",
+        help="forward and backward time per step of hanging cloth",
+        description="Time forward and forward + backward steps of hanging n × n cloth and of "
+        "the 'wind' scene; print a table and write JSON.",
+    )
+    parser.add_argument(
+        "--resolutions", type=_positive_int, nargs="+", default=[16, 32, 64],
+        help="cells per side of the hanging sheets (default: 16 32 64)",
+    )
+    parser.add_argument("--steps", type=_positive_int, default=10, help="steps per measurement")
+    parser.add_argument(
+        "--json", type=Path, default=Path("results/bench_physics.json"), help="result file"
+    )
+    parser.add_argument("--float32", action="store_true", help="benchmark float32")
+    parser.set_defaults(run=_run_bench_physics)
+
+
+def _run_bench_physics(args: argparse.Namespace) -> int:
+    from clothgrad.benchmarks import format_table, run_physics_benchmark
+
+    result = run_physics_benchmark(
+        tuple(args.resolutions),
+        steps=args.steps,
+        dtype=torch.float32 if args.float32 else torch.float64,
+        json_path=args.json,
+        command=args.command_line,
+    )
+    print(format_table(result))
+    print(f"wrote {args.json}")
+    return 0
+
+
+def _positive_int(text: str) -> int:
+    """An argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value

@@ -1,0 +1,59 @@
+"""Tests of the command line (clothgrad.cli), run in-process."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from clothgrad.cli import main
+
+
+def test_simulate_writes_frames_strip_and_summary(tmp_path: Path):
+    """``simulate drop --steps 3`` writes 4 frames, the strip and a summary of 3 steps."""
+    out = tmp_path / "drop"
+    assert main(["simulate", "drop", "--steps", "3", "--out", str(out), "--no-video"]) == 0
+    frames = sorted(p.name for p in (out / "frames").iterdir())
+    assert frames == [f"frame_{k:04d}.obj" for k in range(4)]
+    assert (out / "strip.png").stat().st_size > 0
+    assert not (out / "video.mp4").exists()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["steps"] == 3 and summary["vertices"] == 289 and summary["scene"] == "drop"
+    assert len(summary["final_bounding_box"]["min"]) == 3
+
+
+def test_unknown_scene_exits_2_naming_it(capsys):
+    """An unknown scene name exits with code 2 and a one-line message naming it."""
+    with pytest.raises(SystemExit) as exit_info:
+        main(["simulate", "no-such-scene", "--no-video"])
+    assert exit_info.value.code == 2
+    message = capsys.readouterr().err
+    assert "no-such-scene" in message and message.count("\n") == 1
+
+
+def test_bad_scene_file_exits_2(tmp_path: Path, capsys):
+    """A scene file that is not valid JSON exits with code 2, without a traceback."""
+    bad = tmp_path / "bad.json"
+    bad.write_text("{ not json")
+    with pytest.raises(SystemExit) as exit_info:
+        main(["simulate", str(bad), "--out", str(tmp_path / "out")])
+    assert exit_info.value.code == 2
+    assert "Traceback" not in capsys.readouterr().err
+
+
+def test_bench_physics_writes_documented_json(tmp_path: Path):
+    """``bench physics`` writes one case per resolution plus 'wind', with the documented keys."""
+    path = tmp_path / "b.json"
+    argv = ["bench", "physics", "--resolutions", "4", "--steps", "2", "--json", str(path)]
+    assert main(argv) == 0
+    result = json.loads(path.read_text())
+    assert {"cases", "machine", "versions", "command", "dtype"} <= result.keys()
+    assert [case["name"] for case in result["cases"]] == ["hanging4x4", "wind"]
+    assert result["cases"][0]["vertices"] == 25
+    case_keys = {
+        "name", "vertices", "forward_s_mean", "forward_s_std", "forward_backward_s_per_step",
+        "backward_over_forward", "first_call_s",
+    }
+    assert all(case_keys <= case.keys() for case in result["cases"])
+    assert {"platform", "processor", "cpu_count"} <= result["machine"].keys()
+    assert {"python", "torch", "warp", "numpy", "scipy"} <= result["versions"].keys()
+    assert result["dtype"] == "float64" and result["command"].startswith("clothgrad bench physics")
