@@ -1,0 +1,118 @@
+"""Bad input to the torch-facing API raises a clear error before any kernel runs (DESIGN §5)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+import clothgrad as cg
+from clothgrad.mesh import TriMesh, grid_mesh
+from clothgrad.scene.spec import ClothSpec, Scene
+
+from conftest import gray_interlock, hanging_sheet
+
+F64 = torch.float64
+
+
+@pytest.fixture(scope="module")
+def sim() -> cg.Simulator:
+    return cg.Simulator(hanging_sheet(2))
+
+
+def scene_with_mesh(mesh: TriMesh, **kwargs) -> Scene:
+    return Scene(dt=kwargs.pop("dt", 0.01), cloths=(ClothSpec(mesh=mesh, material=gray_interlock()),), **kwargs)
+
+
+@pytest.mark.parametrize(
+    ("change", "error", "message"),
+    [
+        (lambda s: dataclasses.replace(s, x=s.x[:-1]), ValueError, r"state.x must have shape"),
+        (lambda s: dataclasses.replace(s, v=s.v.float()), TypeError, r"state.v must have dtype"),
+        (lambda s: dataclasses.replace(s, x=torch.full_like(s.x, float("nan"))), ValueError, r"state.x contains NaN"),
+        (lambda s: dataclasses.replace(s, v=s.v.to("meta")), ValueError, r"state.v must be on device"),
+        (lambda s: dataclasses.replace(s, x=s.x.numpy()), TypeError, r"state.x must be a torch.Tensor"),
+    ],
+)
+def test_bad_state(sim, change, error, message):
+    """Wrong shape, dtype, device, type or NaN in the state is named in the error."""
+    with pytest.raises(error, match=message):
+        sim.step(change(sim.initial_state()))
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "error", "message"),
+    [
+        ("density", torch.tensor(0.0, dtype=F64), ValueError, r"density must be positive"),
+        ("density", torch.tensor(-0.1, dtype=F64), ValueError, r"density must be positive"),
+        ("density", torch.tensor([0.1], dtype=F64), ValueError, r"params.density must have shape \[\]"),
+        ("stretching", torch.full((6, 4), float("inf"), dtype=F64), ValueError, r"stretching contains NaN or inf"),
+        ("stretching", -torch.ones(6, 4, dtype=F64), ValueError, r"k0 and k2"),
+        ("bending", -torch.ones(3, 5, dtype=F64), ValueError, r"bending stiffness entries must be >= 0"),
+        ("bending", torch.ones(5, 3, dtype=F64), ValueError, r"params.bending must have shape \[3, 5\]"),
+        ("gravity", torch.zeros(3, dtype=torch.float32), TypeError, r"params.gravity must have dtype"),
+        ("damping", torch.tensor(-1.0, dtype=F64), ValueError, r"damping must be >= 0"),
+    ],
+)
+def test_bad_params(sim, field, value, error, message):
+    """Non-positive density, negative stiffness, NaN/inf, wrong shapes and dtypes are rejected."""
+    params = dataclasses.replace(sim.default_params(), **{field: value})
+    with pytest.raises(error, match=message):
+        sim.step(sim.initial_state(), params=params)
+
+
+def test_bad_forces_and_targets(sim):
+    """Control forces and handle targets must have the documented shapes."""
+    state = sim.initial_state()
+    with pytest.raises(ValueError, match=r"forces must have shape \[9, 3\]"):
+        sim.step(state, forces=torch.zeros(8, 3, dtype=F64))
+    with pytest.raises(ValueError, match=r"forces must have shape \[4, 9, 3\]"):
+        sim.rollout(4, forces=torch.zeros(3, 9, 3, dtype=F64))
+    with pytest.raises(ValueError, match=r"handle_targets must have shape \[2, 3\]"):
+        sim.step(state, handle_targets=torch.zeros(3, 3, dtype=F64))
+    with pytest.raises(ValueError, match="num_steps"):
+        sim.rollout(-1)
+    with pytest.raises(ValueError, match="checkpoint_every"):
+        sim.rollout(3, checkpoint_every=0)
+
+
+def test_bad_simulator_options():
+    """Unsupported dtype, non-positive dt and unknown backward modes are rejected."""
+    scene = hanging_sheet(2)
+    with pytest.raises(TypeError, match="dtype"):
+        cg.Simulator(scene, dtype=torch.float16)
+    with pytest.raises(ValueError, match="time step must be positive"):
+        cg.Simulator(dataclasses.replace(scene, dt=0.0))
+    with pytest.raises(ValueError, match="time step must be positive"):
+        cg.Simulator(dataclasses.replace(scene, dt=-0.01))
+    with pytest.raises(ValueError, match="collision_backward"):
+        cg.Simulator(scene, collision_backward="adjoint")
+    with pytest.raises(TypeError, match="Scene"):
+        cg.Simulator("wind")
+
+
+def test_degenerate_and_non_manifold_meshes():
+    """A face with a repeated vertex, a zero-area face and an edge with three faces are named."""
+    mesh = grid_mesh(1, 1)
+    repeated = dataclasses.replace(mesh, faces=np.array([[0, 1, 1], [0, 3, 2]]), face_uv=np.array([[0, 1, 1], [0, 3, 2]]))
+    with pytest.raises(ValueError, match="face"):
+        cg.Simulator(scene_with_mesh(repeated))
+    flat = grid_mesh(1, 1)
+    flat.uv = flat.uv * np.array([1.0, 0.0])
+    with pytest.raises(ValueError, match="area"):
+        cg.Simulator(scene_with_mesh(flat))
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1]], dtype=float)
+    faces = np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4]])
+    fan = TriMesh(vertices=vertices, faces=faces, name="three-faces-on-one-edge")
+    with pytest.raises(ValueError, match="three-faces-on-one-edge"):
+        cg.Simulator(scene_with_mesh(fan))
+
+
+def test_unknown_material_and_scene():
+    """Unknown built-in names list the choices."""
+    with pytest.raises(ValueError, match="gray-interlock"):
+        cg.load_scene("wind", material="silk")
+    with pytest.raises(ValueError, match="wind"):
+        cg.load_scene("no-such-scene")
