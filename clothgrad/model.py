@@ -12,7 +12,8 @@ import numpy as np
 import torch
 
 from clothgrad.materials.lookup import fold_direction
-from clothgrad.mesh import TriMesh, build_topology, validate_mesh
+from clothgrad.collision.broadphase import PrimitiveSet
+from clothgrad.mesh import TriMesh, build_topology, mesh_edges, validate_mesh
 from clothgrad.scene.spec import HandleSpec, MaterialSpec, ObstacleSpec, Scene
 from clothgrad.solver.blocks import Scatter
 
@@ -117,7 +118,10 @@ class Model:
             block rows (for mat-vecs).
         material: The cloth material (all cloths must share one).
         initial_x, initial_v: Initial positions [m] and velocities [m/s], [V, 3].
-        obstacles: Obstacle specifications (geometry for collisions).
+        obstacle_faces: All obstacles' faces in obstacle vertex numbering, int64 [Fo, 3];
+            ``obstacle_vertices(time)`` their positions [m], [Vo, 3].
+        primitives: Faces and edges of cloth and obstacles in the combined numbering (cloth
+            vertices first, then obstacle vertices), for collision detection.
     """
 
     def __init__(self, scene: Scene, *, dtype: torch.dtype, device: torch.device):
@@ -171,7 +175,47 @@ class Model:
 
         self._build_pattern(mesh.faces, topology.hinges)
         self._build_handles(scene.handles, mesh.vertices)
-        self.obstacles: tuple[ObstacleSpec, ...] = scene.obstacles
+        self._build_obstacles(scene.obstacles)
+        self.primitives = PrimitiveSet(
+            faces=torch.cat([self.face_indices, self.obstacle_faces + self.vertex_count]).to(torch.int32),
+            edges=torch.as_tensor(
+                np.concatenate([topology.edges, mesh_edges(self.obstacle_faces.cpu().numpy()) + self.vertex_count]),
+                dtype=torch.int32, device=device,
+            ),
+            cloth_vertex_count=self.vertex_count,
+            cloth_edge_count=topology.edge_count,
+        )
+
+    def _build_obstacles(self, obstacles: tuple[ObstacleSpec, ...]) -> None:
+        vertices, faces, groups = [], [], []
+        offset = 0
+        for i, obstacle in enumerate(obstacles):
+            validate_mesh(obstacle.mesh, require_manifold=False)
+            if obstacle.start_time > 0 or np.isfinite(obstacle.end_time):
+                raise ValueError(
+                    f"obstacle {i} ({obstacle.mesh.name}): obstacles appearing or vanishing during the "
+                    "simulation (start_time/end_time) are not supported"
+                )
+            count = obstacle.mesh.vertex_count
+            vertices.append(obstacle.mesh.vertices)
+            faces.append(obstacle.mesh.faces + offset)
+            groups.append((slice(offset, offset + count), obstacle.motion))
+            offset += count
+        rest = np.concatenate(vertices) if vertices else np.zeros((0, 3))
+        self.obstacle_rest_vertices = rest
+        self.obstacle_faces = torch.as_tensor(
+            np.concatenate(faces) if faces else np.zeros((0, 3), dtype=np.int64), dtype=torch.int64, device=self.device
+        )
+        self._obstacle_groups = tuple(groups)
+        self.obstacle_vertex_count = rest.shape[0]
+
+    def obstacle_vertices(self, time: float) -> torch.Tensor:
+        """Obstacle vertex positions [m] at ``time`` [s], [Vo, 3] (scripted motions applied)."""
+        positions = self.obstacle_rest_vertices.copy()
+        for vertex_slice, motion in self._obstacle_groups:
+            if motion is not None:
+                positions[vertex_slice] = motion.transform_at(time).apply(positions[vertex_slice])
+        return torch.as_tensor(positions, dtype=self.dtype, device=self.device)
 
     def _build_pattern(self, faces: np.ndarray, hinges: np.ndarray) -> None:
         v = self.vertex_count

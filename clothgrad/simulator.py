@@ -82,6 +82,15 @@ class Simulator:
         return self.model.handle_nodes
 
     @property
+    def obstacle_faces(self) -> torch.Tensor:
+        """All obstacles' faces, concatenated, int64 [Fo, 3] (rows of ``obstacle_vertices``)."""
+        return self.model.obstacle_faces
+
+    def obstacle_vertices(self, step: int) -> torch.Tensor:
+        """Obstacle vertex positions [m], [Vo, 3], at time ``step · dt`` (scripted motion)."""
+        return self.model.obstacle_vertices(step * self.dt)
+
+    @property
     def params(self) -> Params:
         """A fresh copy of the scene's parameters (same as ``default_params()``)."""
         return self.default_params()

@@ -4,7 +4,7 @@ from clothgrad.mesh.grid import grid_mesh
 from clothgrad.mesh.io import read_mesh, write_mesh
 from clothgrad.mesh.obj import read_obj, write_obj
 from clothgrad.mesh.ply import read_ply, write_ply
-from clothgrad.mesh.topology import MeshTopology, build_topology, validate_mesh
+from clothgrad.mesh.topology import MeshTopology, build_topology, mesh_edges, validate_mesh
 from clothgrad.mesh.trimesh import TriMesh
 
 __all__ = [
@@ -12,6 +12,7 @@ __all__ = [
     "TriMesh",
     "build_topology",
     "grid_mesh",
+    "mesh_edges",
     "read_mesh",
     "read_obj",
     "read_ply",

@@ -190,6 +190,22 @@ def _checked_faces(faces: np.ndarray, vertex_count: int, name: str) -> np.ndarra
     return faces
 
 
+def mesh_edges(faces: np.ndarray) -> np.ndarray:
+    """Each undirected edge of a triangle array once, oriented as in its first face, in order of
+    first appearance; works on non-manifold meshes too (obstacles).
+
+    Args:
+        faces: Vertex indices, int [F, 3].
+
+    Returns:
+        Edges int64 [E, 2].
+    """
+    faces = np.asarray(faces, dtype=np.int64)
+    table = _edge_table(faces)
+    first = table.first_half_edge
+    return np.stack([faces.reshape(-1)[first], np.roll(faces, -1, axis=1).reshape(-1)[first]], axis=1)
+
+
 def _edge_table(faces: np.ndarray) -> _EdgeTable:
     """Groups the half-edges of ``faces`` (int64 [F, 3], in range) into undirected edges."""
     start = faces.reshape(-1)
