@@ -8,7 +8,9 @@ from typing import Callable, Literal, Union
 import torch
 from torch.utils.checkpoint import checkpoint
 
+from clothgrad.collision.detect import ImpactDetector
 from clothgrad.errors import SimulationError
+from clothgrad.response.impact_zones import ResponseSettings, resolve_impacts
 from clothgrad.model import Model
 from clothgrad.scene.spec import Scene
 from clothgrad.solver.implicit_euler import StepInputs, implicit_euler_step
@@ -59,6 +61,12 @@ class Simulator:
         self.max_speed = float(max_speed)
         self.collision_backward = collision_backward
         self.model = Model(scene, dtype=dtype, device=self.device)
+        self.collisions_enabled = "collision" not in scene.disable
+        self._detector = ImpactDetector(self.model.primitives) if self.collisions_enabled else None
+        self._response = ResponseSettings(
+            thickness=scene.magic.projection_thickness, backward=collision_backward
+        )
+        self._stats: dict[str, list] = _empty_stats()
 
     # ----------------------------------------------------------------------------- properties
     @property
@@ -185,6 +193,7 @@ class Simulator:
             shape = (num_steps, self.model.handle_count, 3)
             check_tensor("handle_targets", handle_targets, shape, dtype=self.dtype, device=self.device)
 
+        self._stats = _empty_stats()
         positions = [state.x]
         segment = checkpoint_every or num_steps
         done = 0
@@ -223,7 +232,41 @@ class Simulator:
         except FloatingPointError as error:
             raise SimulationError(n, str(error)) from error
         self._check_blow_up(n, x, v)
+        if self._detector is not None:
+            x, v = self._respond(state, x, v, params, n)
         return State(x=x, v=v, step=n + 1)
+
+    def _respond(
+        self, state: State, x_tilde: torch.Tensor, v: torch.Tensor, params: Params, n: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Impact zones: candidate positions → collision-free positions, velocities from them
+        (unchanged where no impact was found)."""
+        mass = params.density * self.model.vertex_area
+        x, stats = resolve_impacts(
+            self._detector, state.x, x_tilde, self.obstacle_vertices(n), self.obstacle_vertices(n + 1),
+            mass, self._response, step=n,
+        )
+        record = self._stats
+        record["impacts"].append(stats.impacts)
+        record["zones"].append(stats.zones)
+        record["zone_iterations"].append(stats.zone_iterations)
+        record["qp_sizes"].append(stats.qp_sizes)
+        record["rigid_zones"].append(stats.rigid_zones)
+        record["proximity_pairs"].append(self._detector.last_candidate_count)
+        if stats.impacts == 0:
+            return x_tilde, v
+        return x, (x - state.x) / self.dt
+
+    def stats(self) -> dict[str, list]:
+        """Per-step collision statistics of the steps since the last ``rollout`` began.
+
+        Returns:
+            Lists with one entry per step: ``impacts`` (impacts resolved), ``zones``,
+            ``zone_iterations``, ``qp_sizes`` (list of (n, m) per zone QP), ``rigid_zones``
+            (vertices frozen by the fallback), ``proximity_pairs`` (broad-phase candidates of
+            the last detection pass).
+        """
+        return {k: list(v) for k, v in self._stats.items()}
 
     def _check_blow_up(self, step: int, x: torch.Tensor, v: torch.Tensor) -> None:
         if not bool(torch.isfinite(x).all() and torch.isfinite(v).all()):
@@ -257,6 +300,10 @@ class Simulator:
             if bool(getattr(params, name) < 0):
                 raise ValueError(f"params.{name} must be >= 0, got {float(getattr(params, name))}")
         return params
+
+
+def _empty_stats() -> dict[str, list]:
+    return {k: [] for k in ("impacts", "zones", "zone_iterations", "qp_sizes", "rigid_zones", "proximity_pairs")}
 
 
 class _Segment:

@@ -2,13 +2,16 @@
 
 ``torch.index_add`` is slow on CPU for the ~10⁴-row scatters of assembly (about 1 ms each at
 289 vertices); a precomputed 0/1 CSR matrix does the same sum about 9× faster, and the adjoint of
-a scatter-sum is a plain gather.
+a scatter-sum is a plain gather. On the CPU the product runs in SciPy (single-threaded): torch's
+sparse kernels use OpenMP threads, which slow down by 10–50× when another process keeps a core
+busy (measured: 7 ms instead of 0.1 ms per scatter on the 2-core machine).
 """
 
 from __future__ import annotations
 
 import warnings
 
+import numpy as np
 import torch
 
 
@@ -29,6 +32,12 @@ class Scatter:
         self.count = count
         self._crow, self._col, self._n = crow, order, n
         self._matrices: dict[torch.dtype, torch.Tensor] = {}
+        self._host_matrix = None
+        if index.device.type == "cpu":
+            import scipy.sparse as sp
+
+            ones = np.ones(n)
+            self._host_matrix = sp.csr_matrix((ones, order.numpy(), crow.numpy()), shape=(count, n))
 
     def _matrix(self, dtype: torch.dtype) -> torch.Tensor:
         """The 0/1 CSR matrix [M, N] in ``dtype`` (built once per dtype)."""
@@ -52,6 +61,9 @@ class _ScatterSum(torch.autograd.Function):
     @staticmethod
     def forward(ctx, values, scatter):  # type: ignore[override]
         ctx.scatter = scatter
+        if scatter._host_matrix is not None and values.device.type == "cpu":
+            summed = scatter._host_matrix @ values.detach().numpy()
+            return torch.from_numpy(np.ascontiguousarray(summed, dtype=summed.dtype)).to(values.dtype)
         return scatter._matrix(values.dtype) @ values
 
     # y_m = Σ_{n: index[n] = m} x_n, so ∂L/∂x_n = ∂L/∂y_{index[n]}: a gather.

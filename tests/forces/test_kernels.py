@@ -81,7 +81,8 @@ def test_stretching_kernel_gradcheck(model, tabulated):
     t = table(model).requires_grad_(True)
     faces, wu, wv, area = stretch_args(model)
     fn = lambda x, t: stretching_forces(x, faces, wu, wv, area, t, tabulated=tabulated)  # noqa: E731
-    assert torch.autograd.gradcheck(fn, (x, t), eps=1e-7, atol=1e-5, rtol=1e-6)
+    # fast_mode checks random projections of the Jacobian (the 30³ grid makes full mode slow)
+    assert torch.autograd.gradcheck(fn, (x, t), eps=1e-7, atol=1e-5, rtol=1e-6, fast_mode=tabulated)
 
 
 def bend_args(model):

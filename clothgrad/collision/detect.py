@@ -1,0 +1,113 @@
+"""Impacts between the start and the candidate end positions of a step (DESIGN §2.3).
+
+Broad phase (BVH over swept boxes) → narrow phase (continuous collision detection for each
+vertex–face and edge–edge candidate) → ``Impacts``: for each hit the four vertices (combined
+cloth + obstacle numbering), the barycentric weights ``w`` with ``Σ w_k x_k`` the separation
+vector, the unit normal ``n`` at the time of impact, oriented toward the side the pair started on,
+and the time ``t`` in [0, 1].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from clothgrad.collision.broadphase import BroadPhase, PrimitiveSet
+from clothgrad.collision.ccd import ccd_edge_edge_detailed, ccd_vertex_face_detailed
+
+
+@dataclass
+class Impacts:
+    """A set of impacts.
+
+    Attributes:
+        vertices: Combined-numbering vertex indices, int64 [K, 4] (vertex–face: point, a, b, c;
+            edge–edge: a0, a1, b0, b1).
+        weights: Weights w [K, 4]: ``Σ_k w_k x_k`` is the separation vector [m].
+        normal: Unit normals [K, 3], with ``n · Σ w_k x_k(0) >= 0`` (the starting side).
+        time: Time of impact in [0, 1] (fraction of the step), [K].
+        edge_edge: True for edge–edge impacts, bool [K].
+        pair: The two primitives, int64 [K, 2]: (vertex, face) or (edge, edge) in the
+            combined numbering; with ``edge_edge`` it identifies the impact across passes.
+    """
+
+    vertices: torch.Tensor
+    weights: torch.Tensor
+    normal: torch.Tensor
+    time: torch.Tensor
+    edge_edge: torch.Tensor
+    pair: torch.Tensor
+
+    def keys(self) -> list[tuple[bool, int, int]]:
+        """One hashable identity per impact: (edge_edge, first primitive, second primitive)."""
+        return list(zip(self.edge_edge.tolist(), self.pair[:, 0].tolist(), self.pair[:, 1].tolist()))
+
+    def select(self, rows: torch.Tensor) -> "Impacts":
+        """The impacts at ``rows`` (indices or a mask)."""
+        return Impacts(*(getattr(self, name)[rows] for name in _FIELDS))
+
+    @property
+    def count(self) -> int:
+        return int(self.vertices.shape[0])
+
+    @staticmethod
+    def concatenate(parts: list["Impacts"]) -> "Impacts":
+        return Impacts(*(torch.cat([getattr(p, name) for p in parts]) for name in _FIELDS))
+
+
+_FIELDS = ("vertices", "weights", "normal", "time", "edge_edge", "pair")
+
+
+class ImpactDetector:
+    """Finds impacts of one primitive set (broad phase trees kept between calls).
+
+    Args:
+        primitives: Cloth and obstacle faces and edges in the combined numbering.
+    """
+
+    def __init__(self, primitives: PrimitiveSet):
+        self.primitives = primitives
+        self.broad_phase = BroadPhase(primitives)
+        self.last_candidate_count = 0
+
+    def find(self, x0: torch.Tensor, x1: torch.Tensor, thickness: float) -> Impacts:
+        """Impacts of the straight-line motion from ``x0`` to ``x1`` ([N, 3] m, combined numbering).
+
+        Args:
+            x0, x1: Start and end positions of all vertices [m], [N, 3].
+            thickness: Contact distance δ [m]: a pair closer than δ at some t is an impact.
+        """
+        p = self.primitives
+        vertex_face, edge_edge = self.broad_phase.candidate_pairs(x0, x1, thickness)
+        self.last_candidate_count = int(vertex_face.shape[0] + edge_edge.shape[0])
+        faces, edges = p.faces.long(), p.edges.long()
+        vf_vertices = torch.cat([vertex_face[:, :1], faces[vertex_face[:, 1]]], dim=1)
+        ee_vertices = torch.cat([edges[edge_edge[:, 0]], edges[edge_edge[:, 1]]], dim=1)
+        parts = [
+            self._narrow(vf_vertices, vertex_face, x0, x1, thickness, edge=False),
+            self._narrow(ee_vertices, edge_edge, x0, x1, thickness, edge=True),
+        ]
+        return Impacts.concatenate(parts)
+
+    @staticmethod
+    def _narrow(
+        vertices: torch.Tensor, pair: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor, thickness: float, *, edge: bool
+    ) -> Impacts:
+        ccd = ccd_edge_edge_detailed if edge else ccd_vertex_face_detailed
+        if vertices.shape[0]:
+            # the narrow phase always runs in float64 (robustness of the cubic's roots)
+            result = ccd(x0[vertices].double(), x1[vertices].double(), thickness=thickness)
+            hit = result.hit
+            vertices, pair = vertices[hit], pair[hit]
+            weights, normal, time = (r[hit].to(x0.dtype) for r in (result.weights, result.normal, result.t))
+        else:
+            weights = x0.new_zeros(0, 4)
+            normal = x0.new_zeros(0, 3)
+            time = x0.new_zeros(0)
+        # orient every normal toward the side the pair started on
+        start_gap = (weights[:, :, None] * x0[vertices]).sum(1)
+        flip = (start_gap * normal).sum(1) < 0
+        normal = torch.where(flip[:, None], -normal, normal)
+        kind = torch.full((vertices.shape[0],), edge, dtype=torch.bool, device=x0.device)
+        return Impacts(vertices=vertices, weights=weights, normal=normal, time=time, edge_edge=kind, pair=pair)

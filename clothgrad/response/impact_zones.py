@@ -1,0 +1,240 @@
+"""Collision response by non-rigid impact zones (Harmon et al. 2008; paper §3.4; DESIGN §2.4).
+
+Loop: detect impacts between the start positions and the current end positions → merge all
+impacts found so far into zones of cloth vertices that touch → for each zone solve
+``min ½ (z − x̃)ᵀ W (z − x̃)  s.t.  G z + h <= 0`` (one row per impact:
+``Σ_k w_k n·z_k >= δ``, obstacle vertices folded into ``h``) → detect again, until no new impact.
+A zone that does not settle within the iteration budget falls back to a rigid (here: frozen —
+the zone keeps its start-of-step positions, which were collision-free) zone; if impacts remain
+after that, ``CollisionResolutionError`` is raised with a dump of the state. Never a silently
+penetrating state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+import torch
+
+from clothgrad.collision.detect import ImpactDetector, Impacts
+from clothgrad.response.qp import zone_qp
+
+
+class CollisionResolutionError(RuntimeError):
+    """Impact zones failed to make a step collision-free.
+
+    Attributes:
+        step: The step index.
+        iterations: Iterations of the impact-zone loop that ran.
+        zone_sizes: Vertex count of each zone at the end.
+        remaining: Impacts still present.
+        dump: Path of a ``torch.save`` file with the start/candidate positions for replay.
+    """
+
+    def __init__(self, step: int, iterations: int, zone_sizes: list[int], remaining: int, dump: str):
+        super().__init__(
+            f"collision response failed at step {step}: {remaining} impacts remain after {iterations} "
+            f"impact-zone iterations (zone sizes {zone_sizes[:10]}{'...' if len(zone_sizes) > 10 else ''}); "
+            f"state dumped to {dump}"
+        )
+        self.step, self.iterations, self.zone_sizes, self.remaining, self.dump = step, iterations, zone_sizes, remaining, dump
+
+
+@dataclass
+class ResponseStats:
+    """What one step's collision response did (for ``Simulator.stats()``)."""
+
+    impacts: int = 0
+    zones: int = 0
+    zone_iterations: int = 0
+    qp_sizes: list[tuple[int, int]] = field(default_factory=list)
+    rigid_zones: int = 0
+
+
+@dataclass(frozen=True)
+class ResponseSettings:
+    """Settings of the impact-zone loop.
+
+    Attributes:
+        thickness: Impact thickness δ [m] (ARCSim's projection thickness): a resolved pair ends
+            the step at least δ apart.
+        max_iterations: Impact-zone iterations before the rigid fallback.
+        backward: QP backward mode, ``"qr"`` or ``"kkt"``.
+    """
+
+    thickness: float
+    max_iterations: int = 30
+    backward: str = "qr"
+
+    @property
+    def detection_thickness(self) -> float:
+        """Distance [m] at which a moving pair counts as an impact: δ/10.
+
+        Below δ on purpose (ARCSim detects at ~0 and projects to δ): a pair just resolved to
+        exactly δ is not detected again on the next pass, so the loop terminates.
+        """
+        return 0.1 * self.thickness
+
+
+def resolve_impacts(
+    detector: ImpactDetector,
+    x0: torch.Tensor,
+    x_tilde: torch.Tensor,
+    obstacle0: torch.Tensor,
+    obstacle1: torch.Tensor,
+    mass: torch.Tensor,
+    settings: ResponseSettings,
+    *,
+    step: int = 0,
+) -> tuple[torch.Tensor, ResponseStats]:
+    """Map candidate end positions to collision-free ones.
+
+    Args:
+        detector: Impact detector of the scene's primitives.
+        x0: Cloth positions at the start of the step [m], [V, 3] (collision-free).
+        x_tilde: Candidate cloth positions at the end of the step [m], [V, 3].
+        obstacle0, obstacle1: Obstacle positions at the start and end of the step [m], [Vo, 3].
+        mass: Cloth vertex masses [kg], [V].
+        settings: Loop settings.
+        step: Step index (for error messages).
+
+    Returns:
+        Collision-free end positions [V, 3] (differentiable in ``x_tilde`` through each zone's
+        QP), and statistics.
+    """
+    stats = ResponseStats()
+    vertex_count = x0.shape[0]
+    start = torch.cat([x0, obstacle0]).detach()
+    z = x_tilde
+    found: list[Impacts] = []
+    seen: set[tuple[bool, int, int]] = set()
+    for iteration in range(settings.max_iterations + 1):
+        detected = detector.find(start, torch.cat([z, obstacle1]).detach(), settings.detection_thickness)
+        new = _new_or_violated(detected, seen, z, obstacle1, settings.thickness)
+        stats.zone_iterations = iteration
+        if new.count == 0:
+            return z, stats
+        if iteration == settings.max_iterations:
+            break
+        found.append(new)
+        impacts = Impacts.concatenate(found)
+        stats.impacts = impacts.count
+        zones = _zones(impacts, vertex_count)
+        stats.zones = len(zones)
+        z = _solve_zones(z, x_tilde, zones, impacts, obstacle1, mass, settings, stats)
+    # rigid fallback: freeze (at their collision-free start positions) the zones still in contact
+    everything = Impacts.concatenate(found + [new])
+    frozen = torch.as_tensor(_zone_vertices_touched(new, _zones(everything, vertex_count), vertex_count), device=z.device)
+    z = torch.where(frozen[:, None], x0, z)
+    stats.rigid_zones = int(frozen.sum())
+    remaining = detector.find(start, torch.cat([z, obstacle1]).detach(), settings.detection_thickness)
+    unresolved = remaining.select(~_satisfied(remaining, z, obstacle1, settings.thickness))
+    if unresolved.count:
+        zone_sizes = [len(v) for v, _ in _zones(everything, vertex_count)]
+        dump = _dump(step, x0, x_tilde, obstacle0, obstacle1, mass)
+        raise CollisionResolutionError(step, settings.max_iterations, zone_sizes, unresolved.count, dump)
+    return z, stats
+
+
+def _new_or_violated(
+    impacts: Impacts, seen: set[tuple[bool, int, int]], z: torch.Tensor, obstacle1: torch.Tensor, thickness: float
+) -> Impacts:
+    """The impacts that need a (further) constraint; records their pairs as seen.
+
+    A pair already constrained is detected again when it starts closer than the detection
+    thickness although its constraint keeps it δ apart at the end: it needs nothing more. It
+    does need a new constraint (with the new time, weights and normal) when its end position is
+    not separated along the new normal, e.g. after the geometry rotated away from the old one.
+    """
+    keys = impacts.keys()
+    fresh = torch.tensor([key not in seen for key in keys], dtype=torch.bool, device=impacts.vertices.device)
+    seen.update(keys)
+    return impacts.select(fresh | ~_satisfied(impacts, z, obstacle1, thickness))
+
+
+def _satisfied(impacts: Impacts, z: torch.Tensor, obstacle1: torch.Tensor, thickness: float) -> torch.Tensor:
+    """Whether each impact's pair ends the step separated along its normal (≥ δ/2)."""
+    positions = torch.cat([z, obstacle1]).detach()[impacts.vertices]
+    gap = ((impacts.weights[:, :, None] * positions).sum(1) * impacts.normal).sum(1)
+    return gap >= 0.5 * thickness
+
+
+def _zones(impacts: Impacts, vertex_count: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Group impacts into zones: connected components of cloth vertices sharing impacts.
+
+    Returns:
+        For each zone, (sorted cloth vertex indices, indices of its impacts).
+    """
+    verts = impacts.vertices.cpu().numpy()
+    free = verts < vertex_count
+    impact_ids = np.repeat(np.arange(len(verts)), 4)[free.reshape(-1)]
+    members = verts.reshape(-1)[free.reshape(-1)]
+    # bipartite graph: cloth vertices [0, V) and impacts [V, V + K)
+    n = vertex_count + len(verts)
+    graph = sp.coo_matrix((np.ones(len(members)), (members, vertex_count + impact_ids)), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    impact_label = label[vertex_count:]
+    zones = []
+    for zone_label in np.unique(impact_label):
+        zone_impacts = np.flatnonzero(impact_label == zone_label)
+        zone_vertices = np.unique(members[np.isin(impact_ids, zone_impacts)])
+        zones.append((zone_vertices, zone_impacts))
+    return zones
+
+
+def _zone_vertices_touched(impacts: Impacts, zones, vertex_count: int) -> np.ndarray:
+    touched = np.zeros(vertex_count, dtype=bool)
+    hit = set(np.unique(impacts.vertices.cpu().numpy()[impacts.vertices.cpu().numpy() < vertex_count]).tolist())
+    for vertices, _ in zones:
+        if hit.intersection(vertices.tolist()):
+            touched[vertices] = True
+    return touched
+
+
+def _solve_zones(z, x_tilde, zones, impacts: Impacts, obstacle1, mass, settings: ResponseSettings, stats: ResponseStats):
+    vertex_count = x_tilde.shape[0]
+    updated = z
+    for zone_vertices, zone_impacts in zones:
+        index = torch.as_tensor(zone_vertices, device=z.device)
+        local = torch.full((vertex_count,), -1, dtype=torch.int64, device=z.device)
+        local[index] = torch.arange(index.shape[0], device=z.device)
+        g, h = _constraints(impacts, torch.as_tensor(zone_impacts, device=z.device), local, obstacle1, settings.thickness, len(zone_vertices))
+        zone_mass = mass[index].detach()
+        w = (zone_mass * (1.0 / zone_mass).mean()).repeat_interleave(3)
+        target = x_tilde[index].reshape(-1).to(torch.float64)
+        solution = zone_qp(target, g.to(torch.float64), h.to(torch.float64), w.to(torch.float64), mode=settings.backward)
+        solution = solution.to(x_tilde.dtype)
+        stats.qp_sizes.append((int(g.shape[1]), int(g.shape[0])))
+        updated = updated.index_copy(0, index, solution.reshape(-1, 3))
+    return updated
+
+
+def _constraints(impacts: Impacts, rows: torch.Tensor, local: torch.Tensor, obstacle1: torch.Tensor, thickness: float, zone_size: int):
+    """``G`` [m, 3 n] and ``h`` [m] of a zone: ``G z + h <= 0`` ⇔ ``Σ_k w_k n·x_k >= δ``."""
+    vertex_count = local.shape[0]
+    verts = impacts.vertices[rows]
+    weights = impacts.weights[rows]
+    normal = impacts.normal[rows]
+    m = rows.shape[0]
+    g = normal.new_zeros(m, zone_size, 3)
+    free = verts < vertex_count
+    rows_idx = torch.arange(m, device=verts.device)[:, None].expand(-1, 4)
+    cols = local[verts.clamp(max=vertex_count - 1)]
+    contrib = -(weights[:, :, None] * normal[:, None, :])  # [m, 4, 3]
+    g.index_put_((rows_idx[free], cols[free]), contrib[free], accumulate=True)
+    fixed_positions = obstacle1[(verts - vertex_count).clamp(min=0)]
+    fixed_term = (weights * (normal[:, None, :] * fixed_positions).sum(-1) * (~free)).sum(1)
+    h = thickness - fixed_term
+    return g.reshape(m, 3 * zone_size), h
+
+
+def _dump(step, x0, x_tilde, obstacle0, obstacle1, mass) -> str:
+    path = Path(tempfile.mkdtemp(prefix="clothgrad-collision-")) / f"step{step}.pt"
+    torch.save({k: v.detach().cpu() for k, v in dict(x0=x0, x_tilde=x_tilde, obstacle0=obstacle0, obstacle1=obstacle1, mass=mass).items()}, path)
+    return str(path)

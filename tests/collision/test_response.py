@@ -1,0 +1,56 @@
+"""Impact zones keep every step intersection-free (checked by the independent checker)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import clothgrad as cg
+
+import scenes
+from intersections import intersections
+
+
+def assert_no_intersections(sim: cg.Simulator, xs: torch.Tensor) -> None:
+    for k in range(xs.shape[0]):
+        found = intersections(xs[k].numpy(), sim.faces.numpy(), sim.obstacle_vertices(k).numpy(), sim.obstacle_faces.numpy())
+        bad = {name: len(v) for name, v in found.items() if len(v)}
+        assert not bad, f"step {k}: intersections {bad}"
+
+
+def run(scene, steps):
+    sim = cg.Simulator(scene)
+    xs = sim.rollout(steps)
+    return sim, xs
+
+
+def test_fast_throw_onto_a_plane_stays_above_it():
+    """A sheet thrown at 4 m/s onto a plane stops on it: no vertex below the plane, no crossing."""
+    sim, xs = run(scenes.fast_throw(), 15)
+    assert_no_intersections(sim, xs)
+    assert xs[:, :, 2].min() >= 0.0
+    stats = sim.stats()
+    assert sum(stats["impacts"]) > 0, "the throw must produce impacts"
+    assert len(stats["impacts"]) == 15
+
+
+def test_sheet_draped_over_a_sharp_box_edge():
+    """A sheet falling across a box edge drapes over it without passing through the box."""
+    sim, xs = run(scenes.drape_over_edge(), 30)
+    assert_no_intersections(sim, xs)
+    assert sum(sim.stats()["impacts"]) > 0
+
+
+def test_sheet_folded_onto_itself_by_moving_handles():
+    """Carrying one edge over the sheet makes cloth–cloth contact, resolved without crossings."""
+    sim, xs = run(scenes.fold(), 50)
+    assert_no_intersections(sim, xs)
+    assert sum(sim.stats()["impacts"]) > 0
+
+
+@pytest.mark.parametrize("resolution", [16])
+def test_pyramid_crumpling_is_intersection_free(resolution):
+    """The crumpled cloth in the pyramid (paper's ablation scene) stays intersection-free."""
+    sim, xs = run(cg.load_scene("pyramid", resolution=resolution), 10)
+    assert_no_intersections(sim, xs)
+    assert sum(sim.stats()["impacts"]) > 0
