@@ -10,6 +10,10 @@ from clothgrad.materials import load_material
 from clothgrad.mesh import grid_mesh
 from clothgrad.scene.spec import ClothSpec, HandleSpec, MaterialSpec, Scene, WindSpec
 
+# The test meshes are small: torch's intra-op threads only add overhead, and on a 2-core machine
+# they slow everything down by 5× or more as soon as another process is busy.
+torch.set_num_threads(1)
+
 
 def gray_interlock(thicken: float = 2.0) -> MaterialSpec:
     """The gray-interlock fabric in SI units, thickened as in the paper's scenes."""

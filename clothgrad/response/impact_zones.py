@@ -228,7 +228,9 @@ def _constraints(impacts: Impacts, rows: torch.Tensor, local: torch.Tensor, obst
     cols = local[verts.clamp(max=vertex_count - 1)]
     contrib = -(weights[:, :, None] * normal[:, None, :])  # [m, 4, 3]
     g.index_put_((rows_idx[free], cols[free]), contrib[free], accumulate=True)
-    fixed_positions = obstacle1[(verts - vertex_count).clamp(min=0)]
+    # obstacle vertices are fixed: their terms move into h (cloth rows of the padding are unused)
+    padded = torch.cat([obstacle1.new_zeros(vertex_count, 3), obstacle1])
+    fixed_positions = padded[verts]
     fixed_term = (weights * (normal[:, None, :] * fixed_positions).sum(-1) * (~free)).sum(1)
     h = thickness - fixed_term
     return g.reshape(m, 3 * zone_size), h

@@ -263,8 +263,9 @@ def _nnls(E: np.ndarray, *, tol: float, max_iterations: int) -> tuple[np.ndarray
     return u, iterations, True
 
 
-_DAQP_PRIMAL_LIMIT = 3000
-"""Largest n for which DAQP gets the primal problem (it factorizes the dense n × n W)."""
+_DAQP_PRIMAL_LIMIT = 1000
+"""Largest n for which DAQP gets the primal problem (it takes W as a dense n × n matrix, 8 MB at
+this size); larger zones get the m × m dual."""
 
 
 def _solve_with_daqp(x_tilde, w_diag, G, h) -> "QPSolution | None":
@@ -286,7 +287,7 @@ def _solve_with_daqp(x_tilde, w_diag, G, h) -> "QPSolution | None":
     settings = dict(primal_tol=1e-12, dual_tol=1e-14)
     bupper = np.full(m, 1e30)
     if n <= _DAQP_PRIMAL_LIMIT:
-        z, _, exitflag, info = daqp.solve(
+        _, _, exitflag, info = daqp.solve(
             np.diag(w_diag), -(w_diag * x_tilde), np.ascontiguousarray(G), -h, np.full(m, -1e30),
             np.zeros(m, dtype=np.int32), **settings,
         )
@@ -300,7 +301,6 @@ def _solve_with_daqp(x_tilde, w_diag, G, h) -> "QPSolution | None":
             M, -(G @ x_tilde + h), np.zeros((0, m)), bupper, np.zeros(m), np.zeros(m, dtype=np.int32), **settings
         )
         lam = np.maximum(np.asarray(lam, dtype=float), 0.0)
-        z = x_tilde - (G.T @ lam) / w_diag
     if exitflag != 1:
         return None
     z = x_tilde - (G.T @ lam) / w_diag
@@ -314,6 +314,10 @@ def solve_zone_qp(
     x_tilde, w_diag, G, h, *, tol: float = 1e-12, max_iterations: int | None = None
 ) -> QPSolution:
     """Solve ``min ½ (z − x̃)ᵀ W (z − x̃)`` s.t. ``G z + h ≤ 0`` exactly (active set, float64).
+
+    DAQP runs first (see ``_solve_with_daqp``; its ``iterations`` are then DAQP's); when it is
+    missing, fails or is not accurate enough, the Lawson–Hanson method below runs, to which
+    ``tol`` and ``max_iterations`` apply.
 
     Args:
         x_tilde: Target (pre-response) positions x̃ [n], m.

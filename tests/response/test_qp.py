@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+import clothgrad.response.qp as qp_module
 from clothgrad.response import (
     QPError,
     QPSolution,
@@ -19,6 +20,22 @@ from clothgrad.response import (
 )
 
 BACKWARDS = {"qr": qp_backward_qr, "kkt": qp_backward_kkt}
+
+
+@pytest.fixture
+def nnls_only(monkeypatch):
+    """Solve with the exact Lawson–Hanson method alone (as without DAQP, or where DAQP fails)."""
+    monkeypatch.setattr(qp_module, "_solve_with_daqp", lambda *args: None)
+
+
+@pytest.fixture(params=["daqp", "nnls"])
+def forward_path(request):
+    """Each forward test runs twice: the default path (DAQP first) and the exact NNLS method alone."""
+    if request.param == "daqp":
+        pytest.importorskip("daqp", reason="daqp is the default forward solver")
+    else:
+        request.getfixturevalue("nnls_only")
+    return request.param
 
 
 def impact_rows(rng: np.random.Generator, m: int, n: int) -> np.ndarray:
@@ -93,7 +110,7 @@ SIZES_AND_ACTIVE = [
 
 @pytest.mark.parametrize("n, m, active", SIZES_AND_ACTIVE)
 @pytest.mark.parametrize("impacts", [True, False])
-def test_forward_recovers_known_solution_to_kkt_accuracy(n, m, active, impacts):
+def test_forward_recovers_known_solution_to_kkt_accuracy(n, m, active, impacts, forward_path):
     """All-inactive, all-active and mixed zones (up to m > 2n): KKT residual ≤ 1e-10, z* and λ* recovered."""
     p = known_problem(n + m + active, n, m, active=active, impacts=impacts)
     sol = solve_zone_qp(*p.data)
@@ -103,11 +120,12 @@ def test_forward_recovers_known_solution_to_kkt_accuracy(n, m, active, impacts):
     assert np.abs(sol.lam - p.lam).max() <= 1e-9 * max(p.lam.max(), 1.0)
     np.testing.assert_array_equal(sol.active, p.lam > 0)
     if active == 0:
-        assert sol.iterations == 0 and np.array_equal(sol.z, p.x_tilde)
+        np.testing.assert_array_equal(sol.z, p.x_tilde)
+        assert forward_path == "daqp" or sol.iterations == 0
 
 
 @pytest.mark.parametrize("seed", range(12))
-def test_forward_matches_quadprog(seed):
+def test_forward_matches_quadprog(seed, forward_path):
     """z and λ agree with quadprog (Goldfarb–Idnani) to 1e-8 on random feasible problems."""
     quadprog = pytest.importorskip("quadprog", reason="quadprog is the independent QP oracle (test extra)")
     rng = np.random.default_rng(100 + seed)
@@ -161,7 +179,7 @@ def vertex_against_obstacles(seed: int) -> tuple[np.ndarray, ...]:
 
 
 @pytest.mark.parametrize("case", list(rank_deficient_zones()))
-def test_forward_rank_deficient_constraints(case):
+def test_forward_rank_deficient_constraints(case, forward_path):
     """Duplicate, combined, re-detected and opposite rows: z* unchanged, residual ≤ 1e-10, Gᵀλ kept."""
     p = rank_deficient_zones()[case]
     sol = solve_zone_qp(*p.data)
@@ -171,7 +189,7 @@ def test_forward_rank_deficient_constraints(case):
     assert np.linalg.matrix_rank(p.G[sol.active]) == sol.active.sum()
 
 
-def test_forward_vertex_against_many_obstacles():
+def test_forward_vertex_against_many_obstacles(forward_path):
     """A single free vertex with 8 impacts (m > n) matches quadprog and keeps ≤ 3 independent actives."""
     data = vertex_against_obstacles(3)
     sol = solve_zone_qp(*data)
@@ -183,7 +201,7 @@ def test_forward_vertex_against_many_obstacles():
     assert relative_error(sol.z, z_ref) <= 1e-8
 
 
-def test_forward_fixed_vertices_keep_their_targets():
+def test_forward_fixed_vertices_keep_their_targets(forward_path):
     """Coordinates with zero G columns (obstacle vertices folded into h) stay at x̃, and pass ḡ through."""
     p = known_problem(11, 30, 8, active=5)
     fixed = np.arange(12, 21)
@@ -199,7 +217,7 @@ def test_forward_fixed_vertices_keep_their_targets():
         np.testing.assert_allclose(grads.x_tilde[fixed], grad_z[fixed], rtol=1e-12)
 
 
-def test_forward_degenerate_touching_constraints():
+def test_forward_degenerate_touching_constraints(forward_path):
     """Constraints tight at z* with λ = 0 are left out of the working set; z* and λ* are recovered."""
     p = known_problem(5, 45, 14, active=5, degenerate=4)
     sol = solve_zone_qp(*p.data)
@@ -210,7 +228,7 @@ def test_forward_degenerate_touching_constraints():
     assert np.all(sol.lam[touching] == 0.0) and not sol.active[touching].any()
 
 
-def test_forward_without_constraints_returns_the_target():
+def test_forward_without_constraints_returns_the_target(forward_path):
     """A zone with m = 0 returns z = x̃, and both backward modes return ḡ for x̃."""
     x_tilde, w = np.arange(6.0), np.full(6, 2.0)
     sol = solve_zone_qp(x_tilde, w, np.zeros((0, 6)), np.zeros(0))
@@ -222,7 +240,7 @@ def test_forward_without_constraints_returns_the_target():
         assert grads.G.shape == (0, 6) and grads.h.shape == (0,)
 
 
-def test_infeasible_constraints_raise_qperror():
+def test_infeasible_constraints_raise_qperror(forward_path):
     """g·z ≤ −1 with −g·z ≤ −1, or a zero row with h > 0, raise QPError naming infeasibility and sizes."""
     g = np.array([0.3, -1.0, 0.2, 0.0, 0.5, 0.1])
     with pytest.raises(QPError, match="infeasible: the constraints are inconsistent") as info:
@@ -232,8 +250,8 @@ def test_infeasible_constraints_raise_qperror():
         solve_zone_qp(np.zeros(6), np.ones(6), np.vstack([g, np.zeros(6)]), np.array([1.0, 0.5]))
 
 
-def test_iteration_cap_raises_qperror_with_residual():
-    """Hitting the iteration cap raises QPError carrying n, m, iterations and a residual."""
+def test_iteration_cap_raises_qperror_with_residual(nnls_only):
+    """Hitting the NNLS iteration cap raises QPError carrying n, m, iterations and a residual."""
     p = known_problem(2, 30, 12, active=8)
     with pytest.raises(QPError, match=r"n=30 variables, m=12 constraints.*iteration cap 2") as info:
         solve_zone_qp(*p.data, max_iterations=2)
@@ -338,7 +356,7 @@ def split_duplicate_multipliers(p: Problem, sol: QPSolution, copies: np.ndarray)
     return dataclasses.replace(sol, lam=lam, active=lam > 0)
 
 
-def test_backward_rank_deficient_transfers_multipliers():
+def test_backward_rank_deficient_transfers_multipliers(forward_path):
     """Duplicated active rows with λ split either way: qr keeps k independent rows, and qr and kkt agree
     with each other and with central differences along perturbations that keep the duplicates equal."""
     base = known_problem(21, 36, 10, active=6)
@@ -372,7 +390,7 @@ def test_backward_rank_deficient_transfers_multipliers():
     assert relative_error(pair_sums[1], pair_sums[0]) <= 1e-10
 
 
-def test_backward_rank_deficient_combination_row():
+def test_backward_rank_deficient_combination_row(forward_path):
     """An active row that is a positive combination of two others: qr and kkt agree along perturbations
     that keep the combination, and both match central differences."""
     p = rank_deficient_zones()["combination of rows"]
@@ -398,7 +416,7 @@ def test_backward_rank_deficient_combination_row():
             assert abs(numeric - analytic) <= 1e-6 * abs(analytic)
 
 
-def test_backward_qr_degenerate_is_the_inactive_one_sided_derivative():
+def test_backward_qr_degenerate_is_the_inactive_one_sided_derivative(forward_path):
     """At a touching constraint (λ = 0, tight), qr gives the one-sided derivative where it stays inactive."""
     p = known_problem(5, 45, 14, active=5, degenerate=4)
     sol = solve_zone_qp(*p.data)
