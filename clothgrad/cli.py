@@ -61,6 +61,7 @@ def _build_parser() -> argparse.ArgumentParser:
     bench = commands.add_parser("bench", help="run a benchmark")
     benchmarks = bench.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
     _add_bench_physics(benchmarks)
+    _add_bench_collisions(benchmarks)
     return parser
 
 
@@ -220,6 +221,36 @@ def _run_bench_physics(args: argparse.Namespace) -> int:
         command=args.command_line,
     )
     print(format_table(result))
+    print(f"wrote {args.json}")
+    return 0
+
+
+# ------------------------------------------------------------------------- bench collisions
+def _add_bench_collisions(benchmarks: argparse._SubParsersAction) -> None:
+    parser = benchmarks.add_parser(
+        "collisions",
+        help="forward step time with collisions (pyramid scene) and its parts",
+        description="Time forward steps of the crumpled cloth in the pyramid: physics, "
+        "detection and QP shares, impacts and zones per step; print a table and write JSON.",
+    )
+    parser.add_argument(
+        "--resolutions", type=int, nargs="+", choices=[8, 16, 32, 64], default=[16, 32],
+        help="pyramid resolutions (default: 16 32)",
+    )
+    parser.add_argument("--steps", type=_positive_int, default=3, help="steps per resolution")
+    parser.add_argument(
+        "--json", type=Path, default=Path("results/bench_collisions.json"), help="result file"
+    )
+    parser.set_defaults(run=_run_bench_collisions)
+
+
+def _run_bench_collisions(args: argparse.Namespace) -> int:
+    from clothgrad.benchmarks import format_collision_table, run_collision_benchmark
+
+    result = run_collision_benchmark(
+        tuple(args.resolutions), steps=args.steps, json_path=args.json, command=args.command_line
+    )
+    print(format_collision_table(result))
     print(f"wrote {args.json}")
     return 0
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 from typing import Callable, Literal, Union
 
 import torch
@@ -227,10 +228,12 @@ class Simulator:
             handle_targets=handle_targets,
             handle_weights=self.model.handle_weights(n * self.dt),
         )
+        clock = time.perf_counter()
         try:
             x, v = implicit_euler_step(self.model, state.x, state.v, params, inputs)
         except FloatingPointError as error:
             raise SimulationError(n, str(error)) from error
+        self._stats["physics_seconds"].append(time.perf_counter() - clock)
         self._check_blow_up(n, x, v)
         if self._detector is not None:
             x, v = self._respond(state, x, v, params, n)
@@ -253,6 +256,8 @@ class Simulator:
         record["qp_sizes"].append(stats.qp_sizes)
         record["rigid_zones"].append(stats.rigid_zones)
         record["proximity_pairs"].append(self._detector.last_candidate_count)
+        record["detection_seconds"].append(stats.detection_seconds)
+        record["qp_seconds"].append(stats.qp_seconds)
         if stats.impacts == 0:
             return x_tilde, v
         return x, (x - state.x) / self.dt
@@ -264,7 +269,8 @@ class Simulator:
             Lists with one entry per step: ``impacts`` (impacts resolved), ``zones``,
             ``zone_iterations``, ``qp_sizes`` (list of (n, m) per zone QP), ``rigid_zones``
             (vertices frozen by the fallback), ``proximity_pairs`` (broad-phase candidates of
-            the last detection pass).
+            the last detection pass), and wall times [s]: ``physics_seconds`` (implicit step),
+            ``detection_seconds`` (broad + narrow phase), ``qp_seconds`` (zone QPs).
         """
         return {k: list(v) for k, v in self._stats.items()}
 
@@ -303,7 +309,9 @@ class Simulator:
 
 
 def _empty_stats() -> dict[str, list]:
-    return {k: [] for k in ("impacts", "zones", "zone_iterations", "qp_sizes", "rigid_zones", "proximity_pairs")}
+    keys = ("impacts", "zones", "zone_iterations", "qp_sizes", "rigid_zones", "proximity_pairs",
+            "physics_seconds", "detection_seconds", "qp_seconds")
+    return {k: [] for k in keys}
 
 
 class _Segment:

@@ -57,3 +57,14 @@ def test_bench_physics_writes_documented_json(tmp_path: Path):
     assert {"platform", "processor", "cpu_count"} <= result["machine"].keys()
     assert {"python", "torch", "warp", "numpy", "scipy"} <= result["versions"].keys()
     assert result["dtype"] == "float64" and result["command"].startswith("clothgrad bench physics")
+
+
+def test_bench_collisions_reports_impacts_and_time_shares(tmp_path: Path):
+    """``bench collisions`` on the 8×8 pyramid records impacts, zones and time shares per case."""
+    path = tmp_path / "c.json"
+    assert main(["bench", "collisions", "--resolutions", "8", "--steps", "1", "--json", str(path)]) == 0
+    result = json.loads(path.read_text())
+    (case,) = result["cases"]
+    assert case["resolution"] == 8 and case["vertices"] == 81
+    assert case["impacts_mean"] > 0 and case["zones_mean"] >= 1
+    assert 0 < case["physics_share"] + case["detection_share"] + case["qp_share"] <= 1.0 + 1e-9

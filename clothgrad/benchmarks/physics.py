@@ -21,22 +21,18 @@ Per case, in a fresh :class:`~clothgrad.Simulator`:
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
-import platform
 import statistics
 import sys
 import time
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
-import scipy
 import torch
-import warp
 
 from clothgrad import Scene, Simulator, load_scene
+from clothgrad.benchmarks.environment import library_versions, machine_info, write_json
 from clothgrad.mesh import grid_mesh
 from clothgrad.scene import ClothSpec, HandleSpec
 
@@ -86,14 +82,12 @@ def run_physics_benchmark(
         "cases": [_time_case(scene, steps=steps, dtype=dtype) for scene in scenes],
         "steps": steps,
         "dtype": str(dtype).removeprefix("torch."),
-        "machine": _machine(),
-        "versions": _versions(),
+        "machine": machine_info(),
+        "versions": library_versions(),
         "command": " ".join(sys.argv) if command is None else command,
     }
     if json_path is not None:
-        path = Path(json_path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+        write_json(json_path, result)
     return result
 
 
@@ -190,42 +184,3 @@ def _recorded_rollout_times(sim: Simulator, steps: int) -> tuple[float, float]:
     middle = time.perf_counter()
     loss.backward()
     return middle - start, time.perf_counter() - middle
-
-
-def _machine() -> dict[str, Any]:
-    """Platform, processor, CPU count, torch's thread count and the load when measured.
-
-    The load average is recorded because other processes on a small machine distort the
-    timings badly: with torch's default of one intra-op thread per core, a single competing
-    busy process slowed a 289-vertex step 5× on 2 cores.
-    """
-    return {
-        "platform": platform.platform(),
-        "processor": platform.processor() or _cpu_model_name(),
-        "cpu_count": os.cpu_count(),
-        "torch_threads": torch.get_num_threads(),
-        "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
-    }
-
-
-def _cpu_model_name() -> str:
-    """The CPU model from ``/proc/cpuinfo`` (Linux), else ``platform.machine()``."""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as stream:
-            for line in stream:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.machine()
-
-
-def _versions() -> dict[str, str]:
-    """Versions of Python and the numerical libraries."""
-    return {
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "warp": warp.__version__,
-        "numpy": np.__version__,
-        "scipy": scipy.__version__,
-    }

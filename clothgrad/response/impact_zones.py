@@ -12,8 +12,8 @@ penetrating state.
 
 from __future__ import annotations
 
-import dataclasses
 import tempfile
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -55,6 +55,8 @@ class ResponseStats:
     zone_iterations: int = 0
     qp_sizes: list[tuple[int, int]] = field(default_factory=list)
     rigid_zones: int = 0
+    detection_seconds: float = 0.0
+    qp_seconds: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -115,7 +117,9 @@ def resolve_impacts(
     found: list[Impacts] = []
     seen: set[tuple[bool, int, int]] = set()
     for iteration in range(settings.max_iterations + 1):
+        clock = time.perf_counter()
         detected = detector.find(start, torch.cat([z, obstacle1]).detach(), settings.detection_thickness)
+        stats.detection_seconds += time.perf_counter() - clock
         new = _new_or_violated(detected, seen, z, obstacle1, settings.thickness)
         stats.zone_iterations = iteration
         if new.count == 0:
@@ -127,7 +131,9 @@ def resolve_impacts(
         stats.impacts = impacts.count
         zones = _zones(impacts, vertex_count)
         stats.zones = len(zones)
+        clock = time.perf_counter()
         z = _solve_zones(z, x_tilde, zones, impacts, obstacle1, mass, settings, stats)
+        stats.qp_seconds += time.perf_counter() - clock
     # rigid fallback: freeze (at their collision-free start positions) the zones still in contact
     everything = Impacts.concatenate(found + [new])
     frozen = torch.as_tensor(_zone_vertices_touched(new, _zones(everything, vertex_count), vertex_count), device=z.device)

@@ -1,0 +1,60 @@
+"""What a benchmark result records about where it ran, and how it is written."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy
+import torch
+import warp
+
+
+def write_json(path: str | os.PathLike, result: dict[str, Any]) -> None:
+    """Write a result as indented JSON, creating parent folders."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+
+
+def machine_info() -> dict[str, Any]:
+    """Platform, processor, CPU count, torch's thread count and the load when measured.
+
+    The load average is recorded because other processes on a small machine distort the
+    timings badly: with torch's default of one intra-op thread per core, a single competing
+    busy process slowed a 289-vertex step 5× on 2 cores.
+    """
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor() or _cpu_model_name(),
+        "cpu_count": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+    }
+
+
+def _cpu_model_name() -> str:
+    """The CPU model from ``/proc/cpuinfo`` (Linux), else ``platform.machine()``."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as stream:
+            for line in stream:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.machine()
+
+
+def library_versions() -> dict[str, str]:
+    """Versions of Python and the numerical libraries."""
+    return {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "warp": warp.__version__,
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+    }
