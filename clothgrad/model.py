@@ -185,6 +185,18 @@ class Model:
             cloth_vertex_count=self.vertex_count,
             cloth_edge_count=topology.edge_count,
         )
+        self._build_primitive_areas(face_area, vertex_area, topology)
+
+    def _build_primitive_areas(self, face_area: np.ndarray, vertex_area: np.ndarray, topology) -> None:
+        """Cloth areas of every primitive in the combined numbering (obstacles: +inf), for the
+        repulsion stiffness ``collision_stiffness × min(areas)``."""
+        edge_faces = topology.edge_faces
+        edge_area = np.where(edge_faces >= 0, face_area[np.maximum(edge_faces, 0)], 0.0).sum(axis=1) / 3.0
+        obstacle_edges = self.primitives.edges.shape[0] - topology.edge_count
+        as_float = lambda a: torch.as_tensor(a, dtype=self.dtype, device=self.device)  # noqa: E731
+        self.primitive_vertex_area = as_float(np.concatenate([vertex_area, np.full(self.obstacle_vertex_count, np.inf)]))
+        self.primitive_face_area = as_float(np.concatenate([face_area, np.full(self.obstacle_faces.shape[0], np.inf)]))
+        self.primitive_edge_area = as_float(np.concatenate([edge_area, np.full(obstacle_edges, np.inf)]))
 
     def _build_obstacles(self, obstacles: tuple[ObstacleSpec, ...]) -> None:
         vertices, faces, groups = [], [], []
@@ -240,6 +252,20 @@ class Model:
         self.element_block_scatter = Scatter(to_device(index[: nf + nh]), pattern.block_count)
         self.face_block_scatter = Scatter(self.face_blocks, pattern.block_count)
         self.block_row_scatter = Scatter(self.block_rows, v)
+
+    def extended_pattern(self, rows: torch.Tensor, cols: torch.Tensor) -> tuple[BlockPattern, torch.Tensor, torch.Tensor]:
+        """The static pattern plus the blocks (rows, cols) of this step's contacts.
+
+        Returns:
+            The pattern, the new index of every static block [B], and of every extra block [Q].
+        """
+        static_rows, static_cols = self.pattern.rows.numpy(), self.pattern.cols.numpy()
+        all_rows = np.concatenate([static_rows, rows.cpu().numpy()])
+        all_cols = np.concatenate([static_cols, cols.cpu().numpy()])
+        pattern, index = BlockPattern.from_pairs(all_rows, all_cols, self.vertex_count)
+        index = torch.as_tensor(index, device=self.device)
+        count = static_rows.shape[0]
+        return pattern, index[:count], index[count:]
 
     def _build_handles(self, handles: tuple[HandleSpec, ...], positions: np.ndarray) -> None:
         nodes = [np.asarray(h.nodes, dtype=np.int64).reshape(-1) for h in handles]

@@ -11,6 +11,7 @@ from torch.utils.checkpoint import checkpoint
 
 from clothgrad.collision.detect import ImpactDetector
 from clothgrad.errors import SimulationError
+from clothgrad.forces.repulsion import ContactPairs
 from clothgrad.response.impact_zones import ResponseSettings, resolve_impacts
 from clothgrad.model import Model
 from clothgrad.scene.spec import Scene
@@ -68,6 +69,7 @@ class Simulator:
             thickness=scene.magic.projection_thickness, backward=collision_backward
         )
         self._stats: dict[str, list] = _empty_stats()
+        self._last_close_pairs = 0
 
     # ----------------------------------------------------------------------------- properties
     @property
@@ -222,11 +224,14 @@ class Simulator:
         else:
             shape = (self.model.handle_count, 3)
             check_tensor("handle_targets", handle_targets, shape, dtype=self.dtype, device=self.device)
+        obstacle_start = self.obstacle_vertices(n)
         inputs = StepInputs(
             dt=self.dt,
             forces=forces,
             handle_targets=handle_targets,
             handle_weights=self.model.handle_weights(n * self.dt),
+            contacts=self._close_pairs(state.x, obstacle_start),
+            obstacle_positions=obstacle_start,
         )
         clock = time.perf_counter()
         try:
@@ -238,6 +243,21 @@ class Simulator:
         if self._detector is not None:
             x, v = self._respond(state, x, v, params, n)
         return State(x=x, v=v, step=n + 1)
+
+    def _close_pairs(self, x: torch.Tensor, obstacle_start: torch.Tensor) -> ContactPairs | None:
+        """Pairs within the repulsion thickness at the start of the step (``None`` when the
+        scene disables proximity or collisions)."""
+        if self._detector is None or "proximity" in self.scene.disable:
+            return None
+        m = self.model
+        positions = torch.cat([x, obstacle_start]).detach()
+        vertices, edge_edge, pair = self._detector.close_pairs(positions, self.scene.magic.repulsion_thickness)
+        vf, ee = pair[~edge_edge], pair[edge_edge]
+        area = positions.new_zeros(pair.shape[0])
+        area[~edge_edge] = torch.minimum(m.primitive_vertex_area[vf[:, 0]], m.primitive_face_area[vf[:, 1]])
+        area[edge_edge] = torch.minimum(m.primitive_edge_area[ee[:, 0]], m.primitive_edge_area[ee[:, 1]])
+        self._last_close_pairs = int(pair.shape[0])
+        return ContactPairs(vertices=vertices, edge_edge=edge_edge, stiffness=self.scene.magic.collision_stiffness * area)
 
     def _respond(
         self, state: State, x_tilde: torch.Tensor, v: torch.Tensor, params: Params, n: int
@@ -255,7 +275,7 @@ class Simulator:
         record["zone_iterations"].append(stats.zone_iterations)
         record["qp_sizes"].append(stats.qp_sizes)
         record["rigid_zones"].append(stats.rigid_zones)
-        record["proximity_pairs"].append(self._detector.last_candidate_count)
+        record["proximity_pairs"].append(self._last_close_pairs)
         record["detection_seconds"].append(stats.detection_seconds)
         record["qp_seconds"].append(stats.qp_seconds)
         if stats.impacts == 0:
@@ -268,8 +288,8 @@ class Simulator:
         Returns:
             Lists with one entry per step: ``impacts`` (impacts resolved), ``zones``,
             ``zone_iterations``, ``qp_sizes`` (list of (n, m) per zone QP), ``rigid_zones``
-            (vertices frozen by the fallback), ``proximity_pairs`` (broad-phase candidates of
-            the last detection pass), and wall times [s]: ``physics_seconds`` (implicit step),
+            (vertices frozen by the fallback), ``proximity_pairs`` (pairs within the repulsion
+            thickness at the start of the step), and wall times [s]: ``physics_seconds`` (implicit step),
             ``detection_seconds`` (broad + narrow phase), ``qp_seconds`` (zone QPs).
         """
         return {k: list(v) for k, v in self._stats.items()}

@@ -10,9 +10,11 @@ point lies in the relative interior of one *feature* (face / two lines, point–
 and the distance to that feature's affine hull equals ``δ``. So ``t*`` is a root of the feature
 polynomial ``g`` (``δ = 0``: the coplanarity cubic for the face or the two lines; otherwise
 ``g = dist² · norm² − δ² · norm²``, of degree 2, 4 or 6). Simple roots are isolated between the
-roots of ``g'`` (found recursively, down to a linear polynomial) and refined by bisection on a
-sign-equivalent function evaluated directly from the positions at ``t`` (better conditioned
-than the expanded coefficients). Multiple roots — tangential contact, sliding, coplanar motion,
+roots of ``g'`` (found recursively, down to a linear polynomial) and refined by safeguarded
+Newton iteration; every evaluation re-expands ``g`` around the current time from the positions
+there, and signs come from a sign-equivalent function of those positions (e.g.
+``|f| − δ |n|``), computed exactly as the distance check computes the same feature's distance,
+so a root found on the inside of ``D = δ`` also passes that check. Multiple roots — tangential contact, sliding, coplanar motion,
 parallel edges, where ``g >= 0`` touches zero — are roots of some derivative of ``g``: every
 root of every derivative in ``[0, 1]`` is a candidate too, as are ``t = 0`` and ``t = 1``. Each
 candidate is accepted iff the true distance there is at most ``δ + tol``, ``tol`` a relative
@@ -72,6 +74,54 @@ def ccd_kernels(dtype: torch.dtype) -> tuple[Any, Any]:
     margin_absolute_share = wp.constant(scalar(1e-3))
     sliver_rtol = wp.constant(scalar(1e-9))
     time_tolerance = wp.constant(scalar(1e-18))
+    probe_step = wp.constant(scalar(1e-17))
+
+    # ---- positions and features ------------------------------------------------------------
+
+    @wp.func
+    def positions_at(x0: mat43, x1: mat43, t: scalar):
+        return (scalar(1.0) - t) * x0 + t * x1
+
+    @wp.func
+    def feature_vectors(kind: int, feature: int, x: mat43):
+        """Feature type and relative vectors (u, v, w) of one feature of the query at x."""
+        ftype = int(_POINT_POINT)
+        zero = vec3()
+        u = zero
+        v = zero
+        w = zero
+        if kind == VERTEX_FACE:
+            # rows p, a, b, c: face; edges ab, bc, ca; vertices a, b, c
+            if feature == 0:
+                ftype = _TRIPLE
+                u = x[0] - x[1]
+                v = x[2] - x[1]
+                w = x[3] - x[1]
+            elif feature < 4:
+                ftype = _POINT_LINE
+                i = feature
+                j = i % 3 + 1
+                u = x[0] - x[i]
+                v = x[j] - x[i]
+            else:
+                u = x[0] - x[feature - 3]
+        else:
+            # rows a0, a1, b0, b1: lines; endpoints against the other line; endpoint pairs
+            if feature == 0:
+                ftype = _TRIPLE
+                u = x[2] - x[0]
+                v = x[1] - x[0]
+                w = x[3] - x[2]
+            elif feature < 5:
+                ftype = _POINT_LINE
+                point = feature - 1  # a0, a1 against line B; b0, b1 against line A
+                origin = wp.where(point < 2, 2, 0)
+                u = x[point] - x[origin]
+                v = x[origin + 1] - x[origin]
+            else:
+                pair = feature - 5
+                u = x[pair // 2] - x[2 + pair % 2]
+        return ftype, u, v, w
 
     # ---- polynomials: c[k] is the coefficient of t^k -------------------------------------
 
@@ -150,16 +200,22 @@ def ccd_kernels(dtype: torch.dtype) -> tuple[Any, Any]:
         return c, degree, length_degree
 
     @wp.func
+    def plane_distance(u: vec3, v: vec3, w: vec3):
+        """|u · (v × w)| / |v × w|, the distance of u from the plane spanned by v and w.
+
+        The single formula behind both the face/lines feature test and the distance check."""
+        n = wp.cross(v, w)
+        return wp.abs(wp.dot(u, n)) / wp.length(n)
+
+    @wp.func
     def feature_direct(ftype: int, u: vec3, v: vec3, w: vec3, delta: scalar):
-        """A function with the sign of g, evaluated from the relative vectors at one time."""
+        """A function with the sign of g (negative: closer than δ to the feature's hull)."""
         value = scalar(0.0)
         if ftype == _TRIPLE:
-            n = wp.cross(v, w)
-            f = wp.dot(u, n)
             if delta == scalar(0.0):
-                value = f
+                value = wp.dot(u, wp.cross(v, w))
             else:
-                value = wp.abs(f) - delta * wp.length(n)
+                value = plane_distance(u, v, w) - delta
         elif ftype == _POINT_LINE:
             value = wp.length(wp.cross(u, v)) - delta * wp.length(v)
         else:
@@ -168,19 +224,16 @@ def ccd_kernels(dtype: torch.dtype) -> tuple[Any, Any]:
 
     @wp.func
     def level_value(
-        ftype: int, order: int, u0: vec3, u1: vec3, v0: vec3, v1: vec3, w0: vec3, w1: vec3,
+        kind: int, feature: int, order: int, x0: mat43, x1: mat43, du: vec3, dv: vec3, dw: vec3,
         delta: scalar, t: scalar,
     ):
         """(A value with the sign of g^(order)(t), the Newton step for g^(order) at t).
 
-        The polynomial is re-expanded around t (Taylor coefficients from the relative vectors at
-        t), so rounding errors stay relative to the local magnitudes, not to the coefficients
-        at t = 0. At order 0 the sign comes from the direct, better conditioned function."""
-        s = scalar(1.0) - t
-        u = s * u0 + t * u1
-        v = s * v0 + t * v1
-        w = s * w0 + t * w1
-        c, degree, length_degree = feature_poly(ftype, u, u1 - u0, v, v1 - v0, w, w1 - w0, delta)
+        The polynomial is re-expanded around t (Taylor coefficients from the positions at t), so
+        rounding errors stay relative to the local magnitudes, not to the coefficients at
+        t = 0. At order 0 the sign comes from the direct, better conditioned function."""
+        ftype, u, v, w = feature_vectors(kind, feature, positions_at(x0, x1, t))
+        c, degree, length_degree = feature_poly(ftype, u, du, v, dv, w, dw, delta)
         value = c[order]
         if order == 0:
             value = feature_direct(ftype, u, v, w, delta)
@@ -189,13 +242,15 @@ def ccd_kernels(dtype: torch.dtype) -> tuple[Any, Any]:
 
     @wp.func
     def interval_root(
-        ftype: int, order: int, u0: vec3, u1: vec3, v0: vec3, v1: vec3, w0: vec3, w1: vec3,
+        kind: int, feature: int, order: int, x0: mat43, x1: mat43, du: vec3, dv: vec3, dw: vec3,
         delta: scalar, lo_in: scalar, hi_in: scalar, f_lo: scalar, f_hi: scalar,
     ):
         """(found, root) of a function monotone on [lo, hi] with end values f_lo, f_hi.
 
         Safeguarded Newton (rtsafe): a Newton step when it stays inside the bracket and at
-        least halves the previous step, a bisection otherwise."""
+        least halves the previous step, a bisection otherwise. A root of g itself is returned
+        on the negative side (within the thickness), probing outward from the converged
+        iterate, so that the distance check agrees with the feature test."""
         found = int(0)
         root = lo_in
         if f_lo == scalar(0.0):
@@ -209,9 +264,10 @@ def ccd_kernels(dtype: torch.dtype) -> tuple[Any, Any]:
             lo = lo_in
             hi = hi_in
             t = scalar(0.5) * (lo + hi)
+            value = scalar(0.0)
             previous_step = hi - lo
             for iteration in range(_ROOT_ITERATIONS):
-                value, newton = level_value(ftype, order, u0, u1, v0, v1, w0, w1, delta, t)
+                value, newton = level_value(kind, feature, order, x0, x1, du, dv, dw, delta, t)
                 if value == scalar(0.0):
                     break
                 if (value < scalar(0.0)) == lo_negative:
@@ -227,12 +283,27 @@ def ccd_kernels(dtype: torch.dtype) -> tuple[Any, Any]:
                 if target == t or previous_step <= time_tolerance:
                     break
                 t = target
+            if order == 0 and value > scalar(0.0):
+                # step toward the negative end, doubling, until the sign flips (or the end)
+                negative_end = wp.where(lo_negative, lo, hi)
+                step = wp.where(lo_negative, -probe_step, probe_step)
+                probe = negative_end
+                for doubling in range(64):
+                    candidate = t + step
+                    if (candidate <= lo) or (candidate >= hi):
+                        break
+                    probe_value, probe_newton = level_value(kind, feature, order, x0, x1, du, dv, dw, delta, candidate)
+                    if probe_value <= scalar(0.0):
+                        probe = candidate
+                        break
+                    step = scalar(2.0) * step
+                t = probe
             root = t
         return found, root
 
     @wp.func
     def feature_candidates(
-        ftype: int, degree: int, u0: vec3, u1: vec3, v0: vec3, v1: vec3, w0: vec3, w1: vec3,
+        kind: int, feature: int, degree: int, x0: mat43, x1: mat43, du: vec3, dv: vec3, dw: vec3,
         delta: scalar,
     ):
         """All roots in [0, 1] of g and of its derivatives (each level isolated by the next)."""
@@ -245,13 +316,13 @@ def ccd_kernels(dtype: torch.dtype) -> tuple[Any, Any]:
             roots = vec7()
             root_count = int(0)
             lo = scalar(0.0)
-            f_lo, newton = level_value(ftype, order, u0, u1, v0, v1, w0, w1, delta, lo)
+            f_lo, newton = level_value(kind, feature, order, x0, x1, du, dv, dw, delta, lo)
             for i in range(critical_count + 1):
                 hi = scalar(1.0)
                 if i < critical_count:
                     hi = critical[i]
-                f_hi, newton = level_value(ftype, order, u0, u1, v0, v1, w0, w1, delta, hi)
-                found, root = interval_root(ftype, order, u0, u1, v0, v1, w0, w1, delta, lo, hi, f_lo, f_hi)
+                f_hi, newton = level_value(kind, feature, order, x0, x1, du, dv, dw, delta, hi)
+                found, root = interval_root(kind, feature, order, x0, x1, du, dv, dw, delta, lo, hi, f_lo, f_hi)
                 if found == 1:
                     if root_count == 0 or root > roots[root_count - 1]:
                         roots[root_count] = root
@@ -283,8 +354,8 @@ def ccd_kernels(dtype: torch.dtype) -> tuple[Any, Any]:
     def point_triangle(p: vec3, a: vec3, b: vec3, c: vec3):
         """Distance from p to the closed triangle abc, and the closest point's barycentrics.
 
-        The minimum over legitimate points of the triangle (the projection when inside, the
-        closest point of each edge), so degenerate triangles need no special case."""
+        The minimum over the closest point of each edge and, when the projection is inside,
+        the distance to the plane, so degenerate triangles need no special case."""
         s = segment_parameter(p, a, b)
         best = wp.length(p - (a + s * (b - a)))
         bary = vec3(scalar(1.0) - s, s, scalar(0.0))
@@ -305,7 +376,7 @@ def ccd_kernels(dtype: torch.dtype) -> tuple[Any, Any]:
             lc = wp.dot(wp.cross(b - a, p - a), n) / nn
             la = scalar(1.0) - lb - lc
             if la >= scalar(0.0) and lb >= scalar(0.0) and lc >= scalar(0.0):
-                d = wp.length(p - (la * a + lb * b + lc * c))
+                d = plane_distance(p - a, b - a, c - a)
                 if d < best:
                     best = d
                     bary = vec3(la, lb, lc)
@@ -314,7 +385,8 @@ def ccd_kernels(dtype: torch.dtype) -> tuple[Any, Any]:
     @wp.func
     def segment_segment(a0: vec3, a1: vec3, b0: vec3, b1: vec3):
         """Distance between the closed segments a0a1 and b0b1, and the closest points'
-        parameters (s on A, u on B); the minimum over legitimate point pairs."""
+        parameters (s on A, u on B): the minimum over each end against the other segment and,
+        when the closest points of the lines are inside both, the distance of the lines."""
         u = segment_parameter(a0, b0, b1)
         best = wp.length(a0 - (b0 + u * (b1 - b0)))
         s_best = scalar(0.0)
@@ -339,21 +411,18 @@ def ccd_kernels(dtype: torch.dtype) -> tuple[Any, Any]:
             u_best = scalar(1.0)
         da = a1 - a0
         db = b1 - b0
-        r = a0 - b0
-        aa = wp.dot(da, da)
-        ab = wp.dot(da, db)
-        bb = wp.dot(db, db)
-        det = aa * bb - ab * ab
-        if det > scalar(0.0):
-            ra = wp.dot(r, da)
-            rb = wp.dot(r, db)
-            s = wp.clamp((ab * rb - bb * ra) / det, scalar(0.0), scalar(1.0))
-            u = wp.clamp((aa * rb - ab * ra) / det, scalar(0.0), scalar(1.0))
-            d = wp.length((a0 + s * da) - (b0 + u * db))
-            if d < best:
-                best = d
-                s_best = s
-                u_best = u
+        n = wp.cross(da, db)
+        nn = wp.dot(n, n)
+        if nn > scalar(0.0):
+            r = b0 - a0
+            s = wp.dot(wp.cross(r, db), n) / nn
+            u = wp.dot(wp.cross(r, da), n) / nn
+            if s >= scalar(0.0) and s <= scalar(1.0) and u >= scalar(0.0) and u <= scalar(1.0):
+                d = plane_distance(r, da, db)
+                if d < best:
+                    best = d
+                    s_best = s
+                    u_best = u
         return best, s_best, u_best
 
     @wp.func
@@ -368,11 +437,6 @@ def ccd_kernels(dtype: torch.dtype) -> tuple[Any, Any]:
             d, s, u = segment_segment(x[0], x[1], x[2], x[3])
             w = vec4(scalar(1.0) - s, s, u - scalar(1.0), -u)
         return d, w
-
-    @wp.func
-    def positions_at(x0: mat43, x1: mat43, t: scalar):
-        return (scalar(1.0) - t) * x0 + t * x1
-
     @wp.func
     def contact_normal(kind: int, x: mat43, x0: mat43, x1: mat43, w: vec4, coordinate_scale: scalar, edge_scale: scalar):
         """Unit normal from B (triangle / edge B) toward A (point / edge A); see ccd.py."""
@@ -400,47 +464,6 @@ def ccd_kernels(dtype: torch.dtype) -> tuple[Any, Any]:
             elif speed > scalar(0.0):
                 n = -relative_velocity / speed
         return n
-
-    @wp.func
-    def feature_vectors(kind: int, feature: int, x: mat43):
-        """Feature type and relative vectors (u, v, w) of one feature of the query at x."""
-        ftype = int(_POINT_POINT)
-        zero = vec3()
-        u = zero
-        v = zero
-        w = zero
-        if kind == VERTEX_FACE:
-            # rows p, a, b, c: face; edges ab, bc, ca; vertices a, b, c
-            if feature == 0:
-                ftype = _TRIPLE
-                u = x[0] - x[1]
-                v = x[2] - x[1]
-                w = x[3] - x[1]
-            elif feature < 4:
-                ftype = _POINT_LINE
-                i = feature
-                j = i % 3 + 1
-                u = x[0] - x[i]
-                v = x[j] - x[i]
-            else:
-                u = x[0] - x[feature - 3]
-        else:
-            # rows a0, a1, b0, b1: lines; endpoints against the other line; endpoint pairs
-            if feature == 0:
-                ftype = _TRIPLE
-                u = x[2] - x[0]
-                v = x[1] - x[0]
-                w = x[3] - x[2]
-            elif feature < 5:
-                ftype = _POINT_LINE
-                point = feature - 1  # a0, a1 against line B; b0, b1 against line A
-                origin = wp.where(point < 2, 2, 0)
-                u = x[point] - x[origin]
-                v = x[origin + 1] - x[origin]
-            else:
-                pair = feature - 5
-                u = x[pair // 2] - x[2 + pair % 2]
-        return ftype, u, v, w
 
     @wp.func
     def earliest_hit(
@@ -504,7 +527,7 @@ def ccd_kernels(dtype: torch.dtype) -> tuple[Any, Any]:
                     continue
             elif certainly_positive(c, degree, margin):
                 continue
-            candidates, count = feature_candidates(ftype, degree, ua, ub, va, vb, wa, wb, delta)
+            candidates, count = feature_candidates(kind, feature, degree, x0, x1, ub - ua, vb - va, wb - wa, delta)
             best = earliest_hit(kind, x0, x1, candidates, count, best, limit)
         if best > scalar(1.0) and not apart:
             d1, w1 = proximity_at(kind, x1)

@@ -15,6 +15,7 @@ import torch
 
 from clothgrad.collision.broadphase import BroadPhase, PrimitiveSet
 from clothgrad.collision.ccd import ccd_edge_edge_detailed, ccd_vertex_face_detailed
+from clothgrad.collision.proximity import edge_edge, point_triangle
 
 
 @dataclass
@@ -89,6 +90,29 @@ class ImpactDetector:
             self._narrow(ee_vertices, edge_edge, x0, x1, thickness, edge=True),
         ]
         return Impacts.concatenate(parts)
+
+    def close_pairs(self, x: torch.Tensor, thickness: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Vertex–face and edge–edge pairs closer than ``thickness`` at positions ``x``.
+
+        Args:
+            x: Positions of all (cloth then obstacle) vertices [m], [N, 3].
+            thickness: Distance bound [m].
+
+        Returns:
+            ``(vertices [P, 4], edge_edge bool [P], pair [P, 2])`` as in ``Impacts``.
+        """
+        p = self.primitives
+        vertex_face, edge_pairs = self.broad_phase.candidate_pairs(x, x, thickness)
+        faces, edges = p.faces.long(), p.edges.long()
+        vf = torch.cat([vertex_face[:, :1], faces[vertex_face[:, 1]]], dim=1)
+        ee = torch.cat([edges[edge_pairs[:, 0]], edges[edge_pairs[:, 1]]], dim=1)
+        with torch.no_grad():
+            near_vf = point_triangle(x[vf]).distance < thickness if vf.shape[0] else torch.zeros(0, dtype=torch.bool)
+            near_ee = edge_edge(x[ee]).distance < thickness if ee.shape[0] else torch.zeros(0, dtype=torch.bool)
+        vertices = torch.cat([vf[near_vf], ee[near_ee]])
+        kind = torch.cat([torch.zeros(int(near_vf.sum()), dtype=torch.bool), torch.ones(int(near_ee.sum()), dtype=torch.bool)])
+        pair = torch.cat([vertex_face[near_vf], edge_pairs[near_ee]])
+        return vertices, kind.to(x.device), pair
 
     @staticmethod
     def _narrow(

@@ -16,6 +16,7 @@ from clothgrad.forces.bending import bending_forces
 from clothgrad.forces.damping import damping_forces
 from clothgrad.forces.gravity import gravity_forces
 from clothgrad.forces.handles import handle_forces
+from clothgrad.forces.repulsion import ContactPairs, repulsion_forces
 from clothgrad.forces.stretching import stretching_forces
 from clothgrad.forces.wind import wind_forces
 from clothgrad.model import Model
@@ -33,12 +34,16 @@ class StepInputs:
         forces: External control forces [N], [V, 3], or ``None``.
         handle_targets: Handle targets [m], [N, 3].
         handle_weights: Handle schedule weights in [0, 1], [N].
+        contacts: Close pairs for repulsion (found at the start of the step), or ``None``.
+        obstacle_positions: Obstacle vertex positions at the start of the step [m], [Vo, 3].
     """
 
     dt: float
     forces: torch.Tensor | None
     handle_targets: torch.Tensor
     handle_weights: torch.Tensor
+    contacts: ContactPairs | None = None
+    obstacle_positions: torch.Tensor | None = None
 
 
 def implicit_euler_step(
@@ -87,7 +92,31 @@ def implicit_euler_step(
     eye = torch.eye(3, dtype=x.dtype, device=x.device)
     matrix = -h * jv - (h * h) * jx
     matrix = matrix.index_add(0, model.diagonal_blocks, mass[:, None, None] * eye)
-    rhs = h * (force + h * block_matvec(jx, cols, model.block_row_scatter, v))
-    dv = block_solve(matrix, rhs, model.pattern)
+    jx_v = block_matvec(jx, cols, model.block_row_scatter, v)
+    pattern = model.pattern
+    if inputs.contacts is not None and inputs.contacts.count:
+        force, jx_v, matrix, pattern = _add_repulsion(model, x, v, inputs, force, jx_v, matrix, h)
+    rhs = h * (force + h * jx_v)
+    dv = block_solve(matrix, rhs, pattern)
     v_next = v + dv
     return x + h * v_next, v_next
+
+
+def _add_repulsion(model: Model, x, v, inputs: StepInputs, force, jx_v, matrix, h: float):
+    """Add the contacts' repulsion to the force, ``∂f/∂x v`` and the matrix (whose pattern grows
+    by the blocks between cloth vertices of cloth–cloth pairs)."""
+    contacts = inputs.contacts
+    positions = torch.cat([x, inputs.obstacle_positions])
+    pair_force, pair_jac = repulsion_forces(positions, contacts, model.scene.magic.repulsion_thickness)
+    verts = contacts.vertices
+    free = verts < model.vertex_count
+    force = force.index_add(0, verts[free], pair_force[free])
+    both = free[:, :, None] & free[:, None, :]
+    rows = verts[:, :, None].expand(-1, 4, 4)[both]
+    cols = verts[:, None, :].expand(-1, 4, 4)[both]
+    blocks = pair_jac[both]
+    jx_v = jx_v.index_add(0, rows, torch.bmm(blocks, v[cols].unsqueeze(-1)).squeeze(-1))
+    pattern, static_index, extra_index = model.extended_pattern(rows, cols)
+    grown = matrix.new_zeros(pattern.block_count, 3, 3).index_add(0, static_index, matrix)
+    grown = grown.index_add(0, extra_index, -(h * h) * blocks)
+    return force, jx_v, grown, pattern

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -41,11 +43,19 @@ def test_sheet_draped_over_a_sharp_box_edge():
     assert sum(sim.stats()["impacts"]) > 0
 
 
-def test_sheet_folded_onto_itself_by_moving_handles():
-    """Carrying one edge over the sheet makes cloth–cloth contact, resolved without crossings."""
-    sim, xs = run(scenes.fold(), 50)
+@pytest.mark.parametrize("repulsion", [True, False])
+def test_sheet_folded_onto_itself_by_moving_handles(repulsion):
+    """Carrying one edge over the sheet folds it without crossings; without repulsion the
+    cloth–cloth contacts are impacts that the zones resolve."""
+    scene = scenes.fold()
+    if not repulsion:
+        scene = dataclasses.replace(scene, disable=frozenset({"proximity"}))
+    sim, xs = run(scene, 50)
     assert_no_intersections(sim, xs)
-    assert sum(sim.stats()["impacts"]) > 0
+    carried = sim.handle_nodes
+    assert xs[-1, carried, 0].min() > 0.15, "the carried edge must end up past the middle of the sheet"
+    if not repulsion:
+        assert sum(sim.stats()["impacts"]) > 0
 
 
 @pytest.mark.parametrize("resolution", [16])

@@ -1,0 +1,70 @@
+"""Repulsion between close primitives (ARCSim's proximity penalty; DESIGN §2.1).
+
+For a vertex–face or edge–edge pair at distance ``d < δ_r`` (the repulsion thickness) the energy
+is ``k v³ / (6 δ_r)`` with ``v = δ_r − d`` and ``k = collision_stiffness × (smallest cloth area of
+the two primitives)``. With the closest-point weights ``w`` and normal ``n`` held fixed,
+``d = n·Σ_k w_k x_k``, so the force on the pair's vertex k is ``f_k = k v² / (2 δ_r) w_k n`` and
+the matrix block ``∂f_k/∂x_l = −(k v / δ_r) w_k w_l n nᵀ``. The backward differentiates all of it
+(the closest points' dependence on x included).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from clothgrad.collision.proximity import edge_edge, point_triangle
+
+
+@dataclass
+class ContactPairs:
+    """Close pairs found at the start of a step (combined cloth + obstacle numbering).
+
+    Attributes:
+        vertices: int64 [P, 4] (vertex–face: point, a, b, c; edge–edge: a0, a1, b0, b1).
+        edge_edge: bool [P].
+        stiffness: ``collision_stiffness × min area`` [N/m], [P].
+    """
+
+    vertices: torch.Tensor
+    edge_edge: torch.Tensor
+    stiffness: torch.Tensor
+
+    @property
+    def count(self) -> int:
+        return int(self.vertices.shape[0])
+
+
+def repulsion_forces(
+    positions: torch.Tensor, contacts: ContactPairs, thickness: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-pair repulsion forces and matrix blocks.
+
+    Args:
+        positions: Positions of all (cloth then obstacle) vertices [m], [N, 3].
+        contacts: The close pairs.
+        thickness: Repulsion thickness δ_r [m].
+
+    Returns:
+        ``(force [P, 4, 3] N, jacobian [P, 4, 4, 3, 3] N/m)`` on each pair's four vertices.
+    """
+    x = positions[contacts.vertices]
+    ee = contacts.edge_edge
+    weights = x.new_zeros(x.shape[0], 4)
+    normal = x.new_zeros(x.shape[0], 3)
+    distance = x.new_zeros(x.shape[0])
+    for mask, closest in ((~ee, point_triangle), (ee, edge_edge)):
+        if bool(mask.any()):
+            result = closest(x[mask])
+            weights = weights.index_put((mask.nonzero()[:, 0],), result.weights)
+            normal = normal.index_put((mask.nonzero()[:, 0],), result.normal)
+            distance = distance.index_put((mask.nonzero()[:, 0],), result.distance)
+    depth = torch.clamp(thickness - distance, min=0.0)
+    k = contacts.stiffness
+    magnitude = k * depth**2 / (2 * thickness)
+    force = (magnitude[:, None] * weights)[:, :, None] * normal[:, None, :]
+    nn = normal[:, :, None] * normal[:, None, :]
+    coupling = -(k * depth / thickness)[:, None, None] * weights[:, :, None] * weights[:, None, :]
+    jacobian = coupling[:, :, :, None, None] * nn[:, None, None]
+    return force, jacobian
