@@ -51,7 +51,7 @@ _TRIPLE = 0  # u · (v × w): the face and the point, or the two lines
 _POINT_LINE = 1  # point u relative to a line of direction v
 _POINT_POINT = 2  # point u relative to a point
 _CANDIDATE_CAPACITY = 21  # 6 + 5 + ... + 1 roots over the derivative levels of a sextic
-_ROOT_ITERATIONS = 100  # bisection alone needs ~64 steps to reach the time tolerance
+_ROOT_ITERATIONS = 100  # Newton converges in a few; pure bisection needs ~60 to reach 1e-18
 
 
 @lru_cache(maxsize=None)
@@ -437,6 +437,7 @@ def ccd_kernels(dtype: torch.dtype) -> tuple[Any, Any]:
             d, s, u = segment_segment(x[0], x[1], x[2], x[3])
             w = vec4(scalar(1.0) - s, s, u - scalar(1.0), -u)
         return d, w
+
     @wp.func
     def contact_normal(kind: int, x: mat43, x0: mat43, x1: mat43, w: vec4, coordinate_scale: scalar, edge_scale: scalar):
         """Unit normal from B (triangle / edge B) toward A (point / edge A); see ccd.py."""

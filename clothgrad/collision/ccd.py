@@ -9,17 +9,19 @@ A query is four points moving linearly over the step, ``x(t) = (1 − t) x0 + t 
 The impact time ``t`` is the **first** time in [0, 1] at which the distance between the two
 closed primitives is at most ``thickness`` (exactly touching when ``thickness = 0``). With
 ``thickness = 0`` it is the first root of the coplanarity cubic
-``(x2 − x1) · ((x3 − x1) × (x4 − x1)) = 0`` at which the primitives touch. Misses have ``t = NaN``
-(and NaN weights and normals), so ``t`` alone also says which queries hit.
+``(x2 − x1) · ((x3 − x1) × (x4 − x1)) = 0`` at which the primitives touch; with
+``thickness > 0`` it comes before that root (it is not the cubic's root followed by a proximity
+test, as in ARCSim). Misses have ``t = NaN`` (and NaN weights and normals), so ``t`` alone also
+says which queries hit.
 
 How (see ``_ccd_kernels.py``): the first touch is a root of one of the query's feature
 polynomials (face/lines, point–line, point–point, of degree ≤ 6) or of one of their derivatives
 (tangential, sliding or coplanar contact, parallel edges); all such roots in [0, 1], and the end
-points, are found by derivative-based root isolation and bisection, and each is checked with the
-exact closed-primitive distance at that time, ``<= thickness + 1e-12 · A`` (``A`` the largest
-absolute coordinate of the query). No contact is missed on the exact benchmark queries of
-Wang et al. 2021; a near-miss closer than the rounding tolerance is reported as a hit (a
-conservative false positive).
+points, are found by derivative-based root isolation and safeguarded Newton iteration, and each
+is checked with the closed-primitive distance at that time, ``<= thickness + 1e-12 · A`` (``A``
+the largest absolute coordinate of the query). No contact is missed on the exact benchmark
+queries of Wang et al. 2021; a near miss closer than the rounding tolerance is reported as a hit
+(a conservative false positive).
 
 Results are not differentiable; ``impact_time_gradient`` gives ``∂t/∂(x0, x1)``.
 """
@@ -208,7 +210,9 @@ def impact_time_gradient(
     ``D(t) = δ`` (the distance reaching the thickness) and this is the implicit-function
     derivative of that equation. Both assume a transversal impact at ``t`` (the defining
     function crosses zero with a non-zero slope): tangential contacts give infinite or NaN
-    values, and an impact at ``t = 0`` of primitives already closer than ``δ`` does not move.
+    values. Where the primitives already touch (or are closer than ``δ``) at ``t = 0`` the
+    impact time stays 0 under small perturbations, but this returns the derivative of the
+    defining equation's root all the same.
     With ``thickness = 0`` it is built from differentiable torch operations (second
     derivatives are available); with ``thickness > 0`` the weights and normal at ``t`` enter as
     constants.

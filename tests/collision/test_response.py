@@ -58,7 +58,7 @@ def test_sheet_folded_onto_itself_by_moving_handles(repulsion):
         assert sum(sim.stats()["impacts"]) > 0
 
 
-@pytest.mark.parametrize("resolution", [16])
+@pytest.mark.parametrize("resolution", [16, 32])
 def test_pyramid_crumpling_is_intersection_free(resolution):
     """The crumpled cloth in the pyramid (paper's ablation scene) stays intersection-free."""
     sim, xs = run(cg.load_scene("pyramid", resolution=resolution), 10)
