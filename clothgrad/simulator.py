@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from typing import Callable, Literal, Union
 
 import torch
@@ -280,6 +281,14 @@ class Simulator:
         record["qp_seconds"].append(stats.qp_seconds)
         if stats.impacts == 0:
             return x_tilde, v
+        if x_tilde.requires_grad:
+            warnings.warn(
+                "clothgrad: the gradient through this step's impact-zone response treats the impact "
+                "geometry (normals, barycentric weights, impact times) as constant; it is exact only "
+                "for impacts whose constraint rows do not depend on positions (e.g. a cloth vertex on "
+                "a static obstacle face)",
+                stacklevel=3,
+            )
         return x, (x - state.x) / self.dt
 
     def stats(self) -> dict[str, list]:

@@ -11,16 +11,17 @@ and the distance to that feature's affine hull equals ``δ``. So ``t*`` is a roo
 polynomial ``g`` (``δ = 0``: the coplanarity cubic for the face or the two lines; otherwise
 ``g = dist² · norm² − δ² · norm²``, of degree 2, 4 or 6). Simple roots are isolated between the
 roots of ``g'`` (found recursively, down to a linear polynomial) and refined by safeguarded
-Newton iteration; every evaluation re-expands ``g`` around the current time from the positions
-there, and signs come from a sign-equivalent function of those positions (e.g.
-``|f| − δ |n|``), computed exactly as the distance check computes the same feature's distance,
-so a root found on the inside of ``D = δ`` also passes that check. Multiple roots — tangential contact, sliding, coplanar motion,
-parallel edges, where ``g >= 0`` touches zero — are roots of some derivative of ``g``: every
-root of every derivative in ``[0, 1]`` is a candidate too, as are ``t = 0`` and ``t = 1``. Each
-candidate is accepted iff the true distance there is at most ``δ + tol``, ``tol`` a relative
-rounding tolerance; the earliest accepted candidate is the impact time. A feature whose
-polynomial is certified positive on ``[0, 1]`` (all Bernstein coefficients above a rounding
-margin) is skipped; with ``δ = 0`` a sign-definite coplanarity cubic proves a miss at once.
+Newton iteration. Every evaluation re-expands ``g`` around the current time from the positions
+there, and signs come from a sign-equivalent function of those positions (``dist_plane − δ``
+for the face or the lines), computed exactly as the distance check computes that feature's
+distance, so a root returned on the inside of ``D = δ`` also passes that check. Multiple roots
+(tangential contact, sliding, coplanar motion, parallel edges, where ``g >= 0`` touches zero)
+are roots of some derivative of ``g``: every root of every derivative in ``[0, 1]`` is a
+candidate too, as are ``t = 0`` and ``t = 1``. Each candidate is accepted iff the distance of
+the closed primitives there is at most ``δ + tol``, ``tol`` a relative rounding tolerance; the
+earliest accepted candidate is the impact time. A feature whose polynomial is certified
+positive on ``[0, 1]`` (all Bernstein coefficients above a rounding margin) is skipped; with
+``δ = 0`` a sign-definite coplanarity cubic proves a miss at once.
 """
 
 from functools import lru_cache
