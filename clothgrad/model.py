@@ -111,7 +111,7 @@ class Model:
         handle_nodes: Handled vertices, int64 [N]; ``handle_anchors`` their initial positions
             [m], [N, 3].
         pattern: Block pattern of the implicit matrix (faces, hinges, diagonal).
-        face_blocks, hinge_blocks, diagonal_blocks: Pattern block of each element pair.
+        face_blocks, diagonal_blocks: Pattern block of each face vertex pair / each vertex.
         element_vertex_scatter: Sums per-corner face forces [3F] then hinge forces [4H] into
             vertices; ``element_block_scatter`` sums face [9F] then hinge [16H] blocks into the
             pattern; ``face_block_scatter`` face blocks only; ``block_row_scatter`` sums over
@@ -164,7 +164,6 @@ class Model:
         self.face_weight_v = as_float(weight_v)
         self.vertex_area = as_float(vertex_area)
         self.hinge_indices = as_index(topology.hinges, torch.int32)
-        self.hinge_indices_i64 = as_index(topology.hinges, torch.int64)
         self.hinge_rest_length = as_float(hinge_length)
         self.hinge_rest_area = as_float(face_area[topology.hinge_faces].sum(axis=1))
         self.hinge_rest_angle = torch.zeros(self.hinge_count, dtype=dtype, device=device)
@@ -245,7 +244,6 @@ class Model:
         self.block_rows = pattern.rows.to(self.device)
         self.block_cols = pattern.cols.to(self.device)
         self.face_blocks = to_device(index[:nf])
-        self.hinge_blocks = to_device(index[nf : nf + nh])
         self.diagonal_blocks = to_device(index[nf + nh :])
         element_vertices = np.concatenate([faces.reshape(-1), hinges.reshape(-1)])
         self.element_vertex_scatter = Scatter(to_device(element_vertices), v)

@@ -70,7 +70,6 @@ class ImpactDetector:
     def __init__(self, primitives: PrimitiveSet):
         self.primitives = primitives
         self.broad_phase = BroadPhase(primitives)
-        self.last_candidate_count = 0
 
     def find(self, x0: torch.Tensor, x1: torch.Tensor, thickness: float) -> Impacts:
         """Impacts of the straight-line motion from ``x0`` to ``x1`` ([N, 3] m, combined numbering).
@@ -81,7 +80,6 @@ class ImpactDetector:
         """
         p = self.primitives
         vertex_face, edge_edge = self.broad_phase.candidate_pairs(x0, x1, thickness)
-        self.last_candidate_count = int(vertex_face.shape[0] + edge_edge.shape[0])
         faces, edges = p.faces.long(), p.edges.long()
         vf_vertices = torch.cat([vertex_face[:, :1], faces[vertex_face[:, 1]]], dim=1)
         ee_vertices = torch.cat([edges[edge_edge[:, 0]], edges[edge_edge[:, 1]]], dim=1)
