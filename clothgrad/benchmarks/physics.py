@@ -2,7 +2,8 @@
 
 Cases: a hanging n × n sheet for each requested resolution (the ``wind`` scene's constants with
 a regular grid in place of its mesh), and the built-in ``wind`` scene itself (289 vertices, the
-material-estimation experiment; goal: step + backward <= 0.01 s on 2 CPU cores).
+material-estimation experiment; goal: step + backward <= 0.01 s on 2 CPU cores). Collision
+detection and repulsion are disabled: this is the physics step alone.
 
 Per case, in a fresh :class:`~clothgrad.Simulator`:
 
@@ -77,7 +78,7 @@ def run_physics_benchmark(
     """
     if not isinstance(steps, int) or steps < 1:
         raise ValueError(f"steps must be a positive int, got {steps!r}")
-    scenes = [hanging_sheet(n) for n in resolutions] + [load_scene("wind")]
+    scenes = [_without_contact(s) for s in [hanging_sheet(n) for n in resolutions] + [load_scene("wind")]]
     result = {
         "cases": [_time_case(scene, steps=steps, dtype=dtype) for scene in scenes],
         "steps": steps,
@@ -89,6 +90,12 @@ def run_physics_benchmark(
     if json_path is not None:
         write_json(json_path, result)
     return result
+
+
+def _without_contact(scene: Scene) -> Scene:
+    """The physics benchmark times the implicit step alone (``clothgrad bench collisions``
+    times contact handling)."""
+    return dataclasses.replace(scene, disable=scene.disable | {"collision", "proximity"})
 
 
 def hanging_sheet(cells: int) -> Scene:
