@@ -11,6 +11,7 @@ import torch
 from torch.utils.checkpoint import checkpoint
 
 from clothgrad.collision.detect import ImpactDetector
+from clothgrad.collision.intersection import edge_face_crossings
 from clothgrad.errors import SimulationError
 from clothgrad.forces.repulsion import ContactPairs
 from clothgrad.response.impact_zones import ResponseSettings, resolve_impacts
@@ -71,6 +72,8 @@ class Simulator:
         )
         self._stats: dict[str, list] = _empty_stats()
         self._last_close_pairs = 0
+        if self._detector is not None:
+            self._check_start_is_intersection_free()
 
     # ----------------------------------------------------------------------------- properties
     @property
@@ -244,6 +247,18 @@ class Simulator:
         if self._detector is not None:
             x, v = self._respond(state, x, v, params, n)
         return State(x=x, v=v, step=n + 1)
+
+    def _check_start_is_intersection_free(self) -> None:
+        """Impact zones keep a state intersection-free only if it starts so: reject the rest."""
+        positions = torch.cat([self.model.initial_x, self.obstacle_vertices(0)])
+        crossings = edge_face_crossings(self._detector.broad_phase, positions)
+        if crossings.shape[0]:
+            first = crossings[:5].tolist()
+            raise ValueError(
+                f"scene {self.scene.name}: the initial state is not intersection-free: "
+                f"{crossings.shape[0]} edge–triangle crossings (combined cloth + obstacle numbering; "
+                f"first (edge, face) pairs: {first}); move the cloth or the obstacles apart"
+            )
 
     def _close_pairs(self, x: torch.Tensor, obstacle_start: torch.Tensor) -> ContactPairs | None:
         """Pairs within the repulsion thickness at the start of the step (``None`` when the

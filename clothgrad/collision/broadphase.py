@@ -87,7 +87,33 @@ def _kernels():
                 pairs[slot, 0] = edge
                 pairs[slot, 1] = other
 
-    return vertex_face_candidates, edge_edge_candidates
+    @wp.kernel(module="unique")
+    def edge_face_candidates(
+        bvh: wp.uint64, lowers: wp.array(dtype=wp.vec3), uppers: wp.array(dtype=wp.vec3),
+        pairs_in: wp.array2d(dtype=wp.int32), faces: wp.array2d(dtype=wp.int32), cloth_vertex_count: int,
+        capacity: int, count: wp.array(dtype=wp.int32), pairs: wp.array2d(dtype=wp.int32),
+    ):
+        # pairs_in holds the edges (two vertices each); an edge and a face sharing a vertex, or
+        # both on obstacles, are skipped
+        edge = wp.tid()
+        a0 = pairs_in[edge, 0]
+        a1 = pairs_in[edge, 1]
+        query = wp.bvh_query_aabb(bvh, lowers[edge], uppers[edge])
+        face = int(0)
+        while wp.bvh_query_next(query, face):
+            f0 = faces[face, 0]
+            f1 = faces[face, 1]
+            f2 = faces[face, 2]
+            if a0 == f0 or a0 == f1 or a0 == f2 or a1 == f0 or a1 == f1 or a1 == f2:
+                continue
+            if a0 >= cloth_vertex_count and f0 >= cloth_vertex_count:
+                continue
+            slot = wp.atomic_add(count, 0, 1)
+            if slot < capacity:
+                pairs[slot, 0] = edge
+                pairs[slot, 1] = face
+
+    return vertex_face_candidates, edge_edge_candidates, edge_face_candidates
 
 
 def swept_boxes(x0: torch.Tensor, x1: torch.Tensor, elements: torch.Tensor, thickness: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -146,7 +172,7 @@ class BroadPhase:
             ``(vertex_face [P, 2], edge_edge [Q, 2])`` int64: (vertex, face) and (edge, edge)
             pairs. Each cloth–cloth edge pair appears once.
         """
-        vertex_face_kernel, edge_edge_kernel = _kernels()
+        vertex_face_kernel, edge_edge_kernel, _ = _kernels()
         p = self.primitives
         extent = float(torch.cat([x0, x1]).abs().max()) if x0.numel() else 1.0
         margin = _ROUNDING_MARGIN * max(extent, 1.0) + thickness
@@ -168,6 +194,19 @@ class BroadPhase:
         )
         return vertex_face, edge_edge
 
+    def edge_face_pairs(self, x: torch.Tensor) -> torch.Tensor:
+        """(edge, face) pairs of all edges and faces whose boxes at positions ``x`` overlap
+        (sharing no vertex, not both on obstacles), int64 [P, 2]; for intersection checks."""
+        p = self.primitives
+        margin = _ROUNDING_MARGIN * max(float(x.abs().max()) if x.numel() else 1.0, 1.0)
+        face_tree = _BoxTree(*swept_boxes(x, x, p.faces, margin))
+        low, high = (b.to(torch.float32).contiguous() for b in swept_boxes(x, x, p.edges, margin))
+        pairs = _run_query(
+            _kernels()[2], face_tree.bvh, wp.from_torch(low, dtype=wp.vec3), wp.from_torch(high, dtype=wp.vec3),
+            self._edges, p.cloth_vertex_count, 4 * p.edges.shape[0], x.device, extra=self._faces,
+        )
+        return pairs
+
     @staticmethod
     def _fit(tree: "_BoxTree | None", box: tuple[torch.Tensor, torch.Tensor]) -> _BoxTree:
         if tree is None:
@@ -176,14 +215,18 @@ class BroadPhase:
         return tree
 
 
-def _run_query(kernel, bvh: wp.Bvh, query_lower, query_upper, elements: wp.array, limit: int, count_hint: int, device) -> torch.Tensor:
+def _run_query(
+    kernel, bvh: wp.Bvh, query_lower, query_upper, elements: wp.array, limit: int, count_hint: int, device,
+    *, extra: wp.array | None = None,
+) -> torch.Tensor:
     capacity = max(64, count_hint)
     while True:
         count = torch.zeros(1, dtype=torch.int32, device=device)
         pairs = torch.empty(capacity, 2, dtype=torch.int32, device=device)
+        arrays = [elements] if extra is None else [elements, extra]
         wp.launch(
             kernel, dim=query_lower.shape[0],
-            inputs=[bvh.id, query_lower, query_upper, elements, limit, capacity],
+            inputs=[bvh.id, query_lower, query_upper, *arrays, limit, capacity],
             outputs=[wp.from_torch(count), wp.from_torch(pairs, dtype=wp.int32)],
             device=wp.device_from_torch(device),
         )

@@ -64,3 +64,18 @@ def test_pyramid_crumpling_is_intersection_free(resolution):
     sim, xs = run(cg.load_scene("pyramid", resolution=resolution), 10)
     assert_no_intersections(sim, xs)
     assert sum(sim.stats()["impacts"]) > 0
+
+
+def test_a_cloth_starting_inside_an_obstacle_is_rejected():
+    """A cloth that starts pierced by an obstacle raises a ValueError naming the crossings."""
+    crossing = scenes.scene(scenes.sheet(4, 0.4, origin=(-0.2, -0.2, 0.0)), obstacles=[scenes.box((-0.1, -0.1, -0.1), (0.1, 0.1, 0.1))])
+    with pytest.raises(ValueError, match="not intersection-free"):
+        cg.Simulator(crossing)
+
+
+def test_an_obstacle_with_a_degenerate_face_is_rejected():
+    """An obstacle face with zero area (three collinear vertices) is named in the error."""
+    bad = scenes.plane()
+    bad.vertices[2] = (bad.vertices[0] + bad.vertices[1]) / 2  # face (0, 1, 2) collapses
+    with pytest.raises(ValueError, match="plane"):
+        cg.Simulator(scenes.scene(scenes.sheet(2, 0.2, origin=(0, 0, 0.1)), obstacles=[bad]))
