@@ -229,6 +229,7 @@ class Simulator:
             shape = (self.model.handle_count, 3)
             check_tensor("handle_targets", handle_targets, shape, dtype=self.dtype, device=self.device)
         obstacle_start = self.obstacle_vertices(n)
+        obstacle_velocity = (self.obstacle_vertices(n + 1) - obstacle_start) / self.dt
         inputs = StepInputs(
             dt=self.dt,
             forces=forces,
@@ -236,6 +237,7 @@ class Simulator:
             handle_weights=self.model.handle_weights(n * self.dt),
             contacts=self._close_pairs(state.x, obstacle_start),
             obstacle_positions=obstacle_start,
+            obstacle_velocities=obstacle_velocity,
         )
         clock = time.perf_counter()
         try:

@@ -36,18 +36,25 @@ class ContactPairs:
         return int(self.vertices.shape[0])
 
 
-def repulsion_forces(
-    positions: torch.Tensor, contacts: ContactPairs, thickness: float
-) -> tuple[torch.Tensor, torch.Tensor]:
+@dataclass
+class Repulsion:
+    """Repulsion of P pairs: forces [P, 4, 3] N, blocks [P, 4, 4, 3, 3] N/m, and the contact
+    geometry friction needs: weights [P, 4], unit normals [P, 3], force magnitudes f_n [P] N."""
+
+    force: torch.Tensor
+    jacobian: torch.Tensor
+    weights: torch.Tensor
+    normal: torch.Tensor
+    magnitude: torch.Tensor
+
+
+def repulsion_forces(positions: torch.Tensor, contacts: ContactPairs, thickness: float) -> Repulsion:
     """Per-pair repulsion forces and matrix blocks.
 
     Args:
         positions: Positions of all (cloth then obstacle) vertices [m], [N, 3].
         contacts: The close pairs.
         thickness: Repulsion thickness δ_r [m].
-
-    Returns:
-        ``(force [P, 4, 3] N, jacobian [P, 4, 4, 3, 3] N/m)`` on each pair's four vertices.
     """
     x = positions[contacts.vertices]
     ee = contacts.edge_edge
@@ -67,4 +74,4 @@ def repulsion_forces(
     nn = normal[:, :, None] * normal[:, None, :]
     coupling = -(k * depth / thickness)[:, None, None] * weights[:, :, None] * weights[:, None, :]
     jacobian = coupling[:, :, :, None, None] * nn[:, None, None]
-    return force, jacobian
+    return Repulsion(force=force, jacobian=jacobian, weights=weights, normal=normal, magnitude=magnitude)

@@ -14,6 +14,7 @@ import torch
 
 from clothgrad.forces.bending import bending_forces
 from clothgrad.forces.damping import damping_forces
+from clothgrad.forces.friction import friction_forces
 from clothgrad.forces.gravity import gravity_forces
 from clothgrad.forces.handles import handle_forces
 from clothgrad.forces.repulsion import ContactPairs, repulsion_forces
@@ -36,6 +37,7 @@ class StepInputs:
         handle_weights: Handle schedule weights in [0, 1], [N].
         contacts: Close pairs for repulsion (found at the start of the step), or ``None``.
         obstacle_positions: Obstacle vertex positions at the start of the step [m], [Vo, 3].
+        obstacle_velocities: Obstacle vertex velocities during the step [m/s], [Vo, 3].
     """
 
     dt: float
@@ -44,6 +46,7 @@ class StepInputs:
     handle_weights: torch.Tensor
     contacts: ContactPairs | None = None
     obstacle_positions: torch.Tensor | None = None
+    obstacle_velocities: torch.Tensor | None = None
 
 
 def implicit_euler_step(
@@ -95,28 +98,35 @@ def implicit_euler_step(
     jx_v = block_matvec(jx, cols, model.block_row_scatter, v)
     pattern = model.pattern
     if inputs.contacts is not None and inputs.contacts.count:
-        force, jx_v, matrix, pattern = _add_repulsion(model, x, v, inputs, force, jx_v, matrix, h)
+        force, jx_v, matrix, pattern = _add_contacts(model, x, v, mass, inputs, force, jx_v, matrix, h)
     rhs = h * (force + h * jx_v)
     dv = block_solve(matrix, rhs, pattern)
     v_next = v + dv
     return x + h * v_next, v_next
 
 
-def _add_repulsion(model: Model, x, v, inputs: StepInputs, force, jx_v, matrix, h: float):
-    """Add the contacts' repulsion to the force, ``∂f/∂x v`` and the matrix (whose pattern grows
-    by the blocks between cloth vertices of cloth–cloth pairs)."""
+def _add_contacts(model: Model, x, v, mass, inputs: StepInputs, force, jx_v, matrix, h: float):
+    """Add the contacts' repulsion and friction to the force, ``∂f/∂x v`` and the matrix (whose
+    pattern grows by the blocks between cloth vertices of cloth–cloth pairs)."""
     contacts = inputs.contacts
+    scene = model.scene
     positions = torch.cat([x, inputs.obstacle_positions])
-    pair_force, pair_jac = repulsion_forces(positions, contacts, model.scene.magic.repulsion_thickness)
+    repulsion = repulsion_forces(positions, contacts, scene.magic.repulsion_thickness)
     verts = contacts.vertices
     free = verts < model.vertex_count
-    force = force.index_add(0, verts[free], pair_force[free])
+    velocities = torch.cat([v, inputs.obstacle_velocities])
+    inverse_mass = torch.cat([1.0 / mass, mass.new_zeros(model.obstacle_vertex_count)])
+    mu = torch.where(free.all(1), scene.friction, scene.obstacle_friction).to(x.dtype)
+    friction_f, friction_jv = friction_forces(
+        velocities, verts, repulsion.weights, repulsion.normal, repulsion.magnitude, mu, inverse_mass, h
+    )
+    force = force.index_add(0, verts[free], (repulsion.force + friction_f)[free])
     both = free[:, :, None] & free[:, None, :]
     rows = verts[:, :, None].expand(-1, 4, 4)[both]
     cols = verts[:, None, :].expand(-1, 4, 4)[both]
-    blocks = pair_jac[both]
-    jx_v = jx_v.index_add(0, rows, torch.bmm(blocks, v[cols].unsqueeze(-1)).squeeze(-1))
+    jx_blocks = repulsion.jacobian[both]
+    jx_v = jx_v.index_add(0, rows, torch.bmm(jx_blocks, v[cols].unsqueeze(-1)).squeeze(-1))
     pattern, static_index, extra_index = model.extended_pattern(rows, cols)
     grown = matrix.new_zeros(pattern.block_count, 3, 3).index_add(0, static_index, matrix)
-    grown = grown.index_add(0, extra_index, -(h * h) * blocks)
+    grown = grown.index_add(0, extra_index, -(h * h) * jx_blocks - h * friction_jv[both])
     return force, jx_v, grown, pattern

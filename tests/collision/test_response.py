@@ -37,10 +37,15 @@ def test_fast_throw_onto_a_plane_stays_above_it():
 
 
 def test_sheet_draped_over_a_sharp_box_edge():
-    """A sheet falling across a box edge drapes over it without passing through the box."""
+    """A sheet falling across a box edge drapes over it without passing through the box: the
+    overhang hangs below the top (z = 0.2), and no vertex below the top is inside (x < 0)."""
     sim, xs = run(scenes.drape_over_edge(), 30)
     assert_no_intersections(sim, xs)
-    assert sum(sim.stats()["impacts"]) > 0
+    assert sum(sim.stats()["proximity_pairs"]) > 0
+    final = xs[-1]
+    below_top = final[:, 2] < 0.2
+    assert final[:, 2].min() < 0.15, "the overhang must hang down"
+    assert final[below_top, 0].min() > -1e-3, "nothing below the top may be inside the box (x < 0)"
 
 
 @pytest.mark.parametrize("repulsion", [True, False])

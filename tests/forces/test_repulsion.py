@@ -11,6 +11,10 @@ F64 = torch.float64
 THICKNESS = 5e-3
 
 
+def _outputs(result):
+    return result.force, result.jacobian
+
+
 def close_pairs():
     """One vertex–face pair 2 mm above a triangle, one edge–edge pair 3 mm apart."""
     positions = torch.tensor(
@@ -29,7 +33,8 @@ def close_pairs():
 def test_repulsion_force_is_minus_the_penalty_gradient():
     """f = −∂E/∂x with E = k v³/(6 δ), v = δ − n·Σ w x, for w and n held at their values."""
     positions, contacts = close_pairs()
-    force, jac = repulsion_forces(positions, contacts, THICKNESS)
+    result = repulsion_forces(positions, contacts, THICKNESS)
+    force, jac = result.force, result.jacobian
     x = positions[contacts.vertices]
     fixed = [point_triangle(x[:1]), edge_edge(x[1:])]
     for p, cp in enumerate(fixed):
@@ -52,7 +57,8 @@ def test_pairs_beyond_the_thickness_feel_nothing():
     positions, contacts = close_pairs()
     positions = positions.clone()
     positions[0, 2] = 0.01
-    force, jac = repulsion_forces(positions, contacts, THICKNESS)
+    result = repulsion_forces(positions, contacts, THICKNESS)
+    force, jac = result.force, result.jacobian
     assert not force[0].any() and not jac[0].any()
 
 
@@ -63,11 +69,11 @@ def test_repulsion_derivative_matches_finite_differences():
     g = torch.Generator().manual_seed(0)
     direction = 1e-3 * torch.randn(positions.shape, generator=g, dtype=F64)
     for output in (0, 1):
-        weights = torch.randn(repulsion_forces(positions, contacts, THICKNESS)[output].shape, generator=g, dtype=F64)
+        weights = torch.randn(_outputs(repulsion_forces(positions, contacts, THICKNESS))[output].shape, generator=g, dtype=F64)
         x = positions.clone().requires_grad_(True)
-        (grad,) = torch.autograd.grad((repulsion_forces(x, contacts, THICKNESS)[output] * weights).sum(), x)
+        (grad,) = torch.autograd.grad((_outputs(repulsion_forces(x, contacts, THICKNESS))[output] * weights).sum(), x)
         step = 1e-4
-        value = lambda e: (repulsion_forces(positions + e * direction, contacts, THICKNESS)[output] * weights).sum()  # noqa: E731
+        value = lambda e: (_outputs(repulsion_forces(positions + e * direction, contacts, THICKNESS))[output] * weights).sum()  # noqa: E731
         numeric = (value(step) - value(-step)) / (2 * step)
         analytic = (grad * direction).sum()
         assert abs(analytic - numeric) <= 1e-6 * abs(numeric), (output, analytic.item(), numeric.item())
