@@ -91,6 +91,10 @@ def _add_simulate(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--format", choices=("obj", "ply"), default="obj", help="frame files")
     parser.add_argument("--no-video", action="store_true", help="do not write video.mp4")
     parser.add_argument("--float32", action="store_true", help="simulate in float32")
+    parser.add_argument(
+        "--allow-initial-intersections", action="store_true",
+        help="simulate a scene whose initial state has intersections (warn instead of failing)",
+    )
     parser.set_defaults(run=_run_simulate)
 
 
@@ -98,7 +102,14 @@ def _run_simulate(args: argparse.Namespace) -> int:
     from clothgrad.viz import render_strip, render_video, write_frames
 
     scene = _load_scene(args)
-    sim = Simulator(scene, dtype=torch.float32 if args.float32 else torch.float64)
+    try:
+        sim = Simulator(
+            scene,
+            dtype=torch.float32 if args.float32 else torch.float64,
+            initial_intersections="warn" if args.allow_initial_intersections else "error",
+        )
+    except ValueError as error:
+        raise _InputError(str(error)) from None
     steps = args.steps if args.steps is not None else _default_steps(scene)
     out = args.out if args.out is not None else Path("out") / scene.name
     out.mkdir(parents=True, exist_ok=True)

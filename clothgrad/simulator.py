@@ -38,6 +38,9 @@ class Simulator:
         device: Torch device of all tensors.
         max_speed: A vertex faster than this [m/s] counts as a blow-up.
         collision_backward: Backward mode of the collision response (``"qr"`` or ``"kkt"``).
+        initial_intersections: What to do when the scene's initial state has edge–triangle
+            crossings (impact zones cannot undo them): ``"error"`` (default) or ``"warn"``.
+            The original work's crumpled 64 × 64 pyramid state has one self-intersection.
     """
 
     def __init__(
@@ -48,6 +51,7 @@ class Simulator:
         device: str | torch.device = "cpu",
         max_speed: float = 1e3,
         collision_backward: Literal["qr", "kkt"] = "qr",
+        initial_intersections: Literal["error", "warn"] = "error",
     ):
         if not isinstance(scene, Scene):
             raise TypeError(f"scene must be a clothgrad Scene (see clothgrad.load_scene), got {type(scene).__name__}")
@@ -57,6 +61,8 @@ class Simulator:
             raise ValueError(f"scene {scene.name}: time step must be positive, got dt={scene.dt}")
         if not (max_speed > 0):
             raise ValueError(f"max_speed must be positive, got {max_speed}")
+        if initial_intersections not in ("error", "warn"):
+            raise ValueError(f"initial_intersections must be 'error' or 'warn', got {initial_intersections!r}")
         if collision_backward not in ("qr", "kkt"):
             raise ValueError(f"collision_backward must be 'qr' or 'kkt', got {collision_backward!r}")
         self.scene = scene
@@ -73,7 +79,7 @@ class Simulator:
         self._stats: dict[str, list] = _empty_stats()
         self._last_close_pairs = 0
         if self._detector is not None:
-            self._check_start_is_intersection_free()
+            self._check_start_is_intersection_free(initial_intersections)
 
     # ----------------------------------------------------------------------------- properties
     @property
@@ -250,17 +256,20 @@ class Simulator:
             x, v = self._respond(state, x, v, params, n)
         return State(x=x, v=v, step=n + 1)
 
-    def _check_start_is_intersection_free(self) -> None:
-        """Impact zones keep a state intersection-free only if it starts so: reject the rest."""
+    def _check_start_is_intersection_free(self, action: str) -> None:
+        """Impact zones keep a state intersection-free only if it starts so."""
         positions = torch.cat([self.model.initial_x, self.obstacle_vertices(0)])
         crossings = edge_face_crossings(self._detector.broad_phase, positions)
         if crossings.shape[0]:
-            first = crossings[:5].tolist()
-            raise ValueError(
+            message = (
                 f"scene {self.scene.name}: the initial state is not intersection-free: "
                 f"{crossings.shape[0]} edge–triangle crossings (combined cloth + obstacle numbering; "
-                f"first (edge, face) pairs: {first}); move the cloth or the obstacles apart"
+                f"first (edge, face) pairs: {crossings[:5].tolist()}); move the cloth or the obstacles "
+                "apart, or pass initial_intersections='warn' to simulate anyway"
             )
+            if action == "error":
+                raise ValueError(message)
+            warnings.warn(message, stacklevel=3)
 
     def _close_pairs(self, x: torch.Tensor, obstacle_start: torch.Tensor) -> ContactPairs | None:
         """Pairs within the repulsion thickness at the start of the step (``None`` when the

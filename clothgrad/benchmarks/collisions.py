@@ -63,7 +63,8 @@ def run_collision_benchmark(
 
 
 def _time_resolution(resolution: int, steps: int) -> dict[str, Any]:
-    sim = Simulator(load_scene("pyramid", resolution=resolution))
+    # the original 64 × 64 crumpled state has one self-intersection: simulate it anyway
+    sim = Simulator(load_scene("pyramid", resolution=resolution), initial_intersections="warn")
     state = sim.initial_state()
     sim.rollout(0)  # resets the statistics
     durations = []

@@ -84,3 +84,12 @@ def test_an_obstacle_with_a_degenerate_face_is_rejected():
     bad.vertices[2] = (bad.vertices[0] + bad.vertices[1]) / 2  # face (0, 1, 2) collapses
     with pytest.raises(ValueError, match="plane"):
         cg.Simulator(scenes.scene(scenes.sheet(2, 0.2, origin=(0, 0, 0.1)), obstacles=[bad]))
+
+
+def test_the_original_64x64_pyramid_state_has_one_self_intersection():
+    """The shipped crumpled 64² state is not intersection-free: an error by default, a warning on request."""
+    scene = cg.load_scene("pyramid", resolution=64)
+    with pytest.raises(ValueError, match="1 edge–triangle crossings"):
+        cg.Simulator(scene)
+    with pytest.warns(UserWarning, match="not intersection-free"):
+        cg.Simulator(scene, initial_intersections="warn")
