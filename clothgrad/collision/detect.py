@@ -71,18 +71,25 @@ class ImpactDetector:
         self.primitives = primitives
         self.broad_phase = BroadPhase(primitives)
 
-    def find(self, x0: torch.Tensor, x1: torch.Tensor, thickness: float) -> Impacts:
+    def find(self, x0: torch.Tensor, x1: torch.Tensor, thickness: float, *, moved: torch.Tensor | None = None) -> Impacts:
         """Impacts of the straight-line motion from ``x0`` to ``x1`` ([N, 3] m, combined numbering).
 
         Args:
             x0, x1: Start and end positions of all vertices [m], [N, 3].
             thickness: Contact distance δ [m]: a pair closer than δ at some t is an impact.
+            moved: Optional mask [N] of the vertices whose motion changed since a previous call
+                with the same ``x0``: only pairs touching one of them are tested (the others'
+                motion, hence their result, is unchanged).
         """
         p = self.primitives
         vertex_face, edge_edge = self.broad_phase.candidate_pairs(x0, x1, thickness)
         faces, edges = p.faces.long(), p.edges.long()
         vf_vertices = torch.cat([vertex_face[:, :1], faces[vertex_face[:, 1]]], dim=1)
         ee_vertices = torch.cat([edges[edge_edge[:, 0]], edges[edge_edge[:, 1]]], dim=1)
+        if moved is not None:
+            keep_vf, keep_ee = moved[vf_vertices].any(1), moved[ee_vertices].any(1)
+            vertex_face, vf_vertices = vertex_face[keep_vf], vf_vertices[keep_vf]
+            edge_edge, ee_vertices = edge_edge[keep_ee], ee_vertices[keep_ee]
         parts = [
             self._narrow(vf_vertices, vertex_face, x0, x1, thickness, edge=False),
             self._narrow(ee_vertices, edge_edge, x0, x1, thickness, edge=True),

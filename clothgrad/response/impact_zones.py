@@ -116,9 +116,14 @@ def resolve_impacts(
     z = x_tilde
     found: list[Impacts] = []
     seen: set[tuple[bool, int, int]] = set()
+    previous_end: torch.Tensor | None = None
     for iteration in range(settings.max_iterations + 1):
         clock = time.perf_counter()
-        detected = detector.find(start, torch.cat([z, obstacle1]).detach(), settings.detection_thickness)
+        end = torch.cat([z, obstacle1]).detach()
+        # after the first pass only pairs with a vertex moved by the last zone solves can change
+        moved = None if previous_end is None else (end != previous_end).any(1)
+        detected = detector.find(start, end, settings.detection_thickness, moved=moved)
+        previous_end = end
         stats.detection_seconds += time.perf_counter() - clock
         new = _new_or_violated(detected, seen, z, obstacle1, settings.thickness)
         stats.zone_iterations = iteration
