@@ -234,8 +234,8 @@ class Simulator:
         else:
             shape = (self.model.handle_count, 3)
             check_tensor("handle_targets", handle_targets, shape, dtype=self.dtype, device=self.device)
-        obstacle_start = self.obstacle_vertices(n)
-        obstacle_velocity = (self.obstacle_vertices(n + 1) - obstacle_start) / self.dt
+        obstacle_start, obstacle_end = self.obstacle_vertices(n), self.obstacle_vertices(n + 1)
+        obstacle_velocity = (obstacle_end - obstacle_start) / self.dt
         inputs = StepInputs(
             dt=self.dt,
             forces=forces,
@@ -253,7 +253,7 @@ class Simulator:
         self._stats["physics_seconds"].append(time.perf_counter() - clock)
         self._check_blow_up(n, x, v)
         if self._detector is not None:
-            x, v = self._respond(state, x, v, params, n)
+            x, v = self._respond(state, x, v, params, obstacle_start, obstacle_end)
         return State(x=x, v=v, step=n + 1)
 
     def _check_start_is_intersection_free(self, action: str) -> None:
@@ -287,14 +287,14 @@ class Simulator:
         return ContactPairs(vertices=vertices, edge_edge=edge_edge, stiffness=self.scene.magic.collision_stiffness * area)
 
     def _respond(
-        self, state: State, x_tilde: torch.Tensor, v: torch.Tensor, params: Params, n: int
+        self, state: State, x_tilde: torch.Tensor, v: torch.Tensor, params: Params,
+        obstacle_start: torch.Tensor, obstacle_end: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Impact zones: candidate positions → collision-free positions, velocities from them
         (unchanged where no impact was found)."""
         mass = params.density * self.model.vertex_area
         x, stats = resolve_impacts(
-            self._detector, state.x, x_tilde, self.obstacle_vertices(n), self.obstacle_vertices(n + 1),
-            mass, self._response, step=n,
+            self._detector, state.x, x_tilde, obstacle_start, obstacle_end, mass, self._response, step=state.step,
         )
         record = self._stats
         record["impacts"].append(stats.impacts)

@@ -18,7 +18,7 @@ from typing import Any
 import torch
 
 from clothgrad import Simulator, load_scene
-from clothgrad.benchmarks.environment import library_versions, machine_info, write_json
+from clothgrad.benchmarks.environment import format_columns, library_versions, machine_info, write_json
 
 _TABLE_COLUMNS = (
     ("resolution", "res", "{}"),
@@ -96,9 +96,5 @@ def _time_resolution(resolution: int, steps: int) -> dict[str, Any]:
 
 
 def format_collision_table(result: dict[str, Any]) -> str:
-    """The result as a fixed-width text table."""
-    rows = [[fmt.format(case[key]) for key, _, fmt in _TABLE_COLUMNS] for case in result["cases"]]
-    headers = [title for _, title, _ in _TABLE_COLUMNS]
-    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(headers)]
-    line = lambda cells: "  ".join(c.rjust(w) for c, w in zip(cells, widths))  # noqa: E731
-    return "\n".join([line(headers), line(["-" * w for w in widths])] + [line(r) for r in rows])
+    """The cases of a :func:`run_collision_benchmark` result as an aligned text table."""
+    return format_columns(result["cases"], _TABLE_COLUMNS)

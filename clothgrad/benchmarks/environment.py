@@ -14,6 +14,16 @@ import torch
 import warp
 
 
+def format_columns(cases: list[dict[str, Any]], columns: tuple[tuple[str, str, str], ...]) -> str:
+    """Result cases as an aligned text table; ``columns`` are (key, title, format) triples."""
+    header = [title for _, title, _ in columns]
+    rows = [[fmt.format(case[key]) for key, _, fmt in columns] for case in cases]
+    widths = [max(len(row[i]) for row in [header, *rows]) for i in range(len(header))]
+    lines = ["  ".join(cell.rjust(width) for cell, width in zip(row, widths)) for row in [header, *rows]]
+    lines.insert(1, "  ".join("-" * width for width in widths))
+    return "\n".join(lines)
+
+
 def write_json(path: str | os.PathLike, result: dict[str, Any]) -> None:
     """Write a result as indented JSON, creating parent folders."""
     path = Path(path)

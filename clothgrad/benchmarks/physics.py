@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from clothgrad import Scene, Simulator, load_scene
-from clothgrad.benchmarks.environment import library_versions, machine_info, write_json
+from clothgrad.benchmarks.environment import format_columns, library_versions, machine_info, write_json
 from clothgrad.mesh import grid_mesh
 from clothgrad.scene import ClothSpec, HandleSpec
 
@@ -128,14 +128,7 @@ def hanging_sheet(cells: int) -> Scene:
 
 def format_table(result: dict[str, Any]) -> str:
     """The cases of a :func:`run_physics_benchmark` result as an aligned text table."""
-    header = [title for _, title, _ in _TABLE_COLUMNS]
-    rows = [[fmt.format(case[key]) for key, _, fmt in _TABLE_COLUMNS] for case in result["cases"]]
-    widths = [max(len(row[i]) for row in [header, *rows]) for i in range(len(header))]
-    lines = [
-        "  ".join(cell.rjust(width) for cell, width in zip(row, widths)) for row in [header, *rows]
-    ]
-    lines.insert(1, "  ".join("-" * width for width in widths))
-    return "\n".join(lines)
+    return format_columns(result["cases"], _TABLE_COLUMNS)
 
 
 def _time_case(scene: Scene, *, steps: int, dtype: torch.dtype) -> dict[str, Any]:

@@ -140,14 +140,14 @@ def resolve_impacts(
         z = _solve_zones(z, x_tilde, zones, impacts, obstacle1, mass, settings, stats)
         stats.qp_seconds += time.perf_counter() - clock
     # rigid fallback: freeze (at their collision-free start positions) the zones still in contact
-    everything = Impacts.concatenate(found + [new])
-    frozen = torch.as_tensor(_zone_vertices_touched(new, _zones(everything, vertex_count), vertex_count), device=z.device)
+    zones = _zones(Impacts.concatenate(found + [new]), vertex_count)
+    frozen = torch.as_tensor(_zone_vertices_touched(new, zones, vertex_count), device=z.device)
     z = torch.where(frozen[:, None], x0, z)
     stats.rigid_zones = int(frozen.sum())
     remaining = detector.find(start, torch.cat([z, obstacle1]).detach(), settings.detection_thickness)
     unresolved = remaining.select(~_satisfied(remaining, z, obstacle1, settings.thickness))
     if unresolved.count:
-        zone_sizes = [len(v) for v, _ in _zones(everything, vertex_count)]
+        zone_sizes = [len(v) for v, _ in zones]
         dump = _dump(step, x0, x_tilde, obstacle0, obstacle1, mass)
         raise CollisionResolutionError(step, settings.max_iterations, zone_sizes, unresolved.count, dump)
     return z, stats
@@ -201,7 +201,8 @@ def _zones(impacts: Impacts, vertex_count: int) -> list[tuple[np.ndarray, np.nda
 
 def _zone_vertices_touched(impacts: Impacts, zones, vertex_count: int) -> np.ndarray:
     touched = np.zeros(vertex_count, dtype=bool)
-    hit = set(np.unique(impacts.vertices.cpu().numpy()[impacts.vertices.cpu().numpy() < vertex_count]).tolist())
+    vertices = impacts.vertices.cpu().numpy()
+    hit = set(np.unique(vertices[vertices < vertex_count]).tolist())
     for vertices, _ in zones:
         if hit.intersection(vertices.tolist()):
             touched[vertices] = True
