@@ -1,20 +1,26 @@
 """clothgrad: differentiable cloth simulation as a PyTorch layer.
 
 Liang, Lin, Koltun, "Differentiable Cloth Simulation for Inverse Problems" (NeurIPS 2019), with
-exact gradients through the implicit solve (and, in later modules, through collisions).
+exact gradients through the implicit solve and through collision handling (repulsion, friction,
+impact-zone QPs with their contact geometry).
 """
 
 from clothgrad.errors import SimulationError
+from clothgrad.gradients import GradientReport, gradcheck
+from clothgrad.response.impact_zones import CollisionResolutionError
 from clothgrad.scene import Scene, load_scene, scene_names
 from clothgrad.simulator import Simulator
 from clothgrad.state import Params, State
 
 __all__ = [
+    "CollisionResolutionError",
+    "GradientReport",
     "Params",
     "Scene",
     "SimulationError",
     "Simulator",
     "State",
+    "gradcheck",
     "load_scene",
     "scene_names",
 ]

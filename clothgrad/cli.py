@@ -1,4 +1,4 @@
-"""The ``clothgrad`` command line: run scenes and benchmarks.
+"""The ``clothgrad`` command line: run scenes, the paper's experiments and benchmarks.
 
 Each subcommand is a pair of functions: ``_add_<name>`` declares its arguments on a subparser
 and sets ``run`` to ``_run_<name>``, which does the work and returns the exit code. Input
@@ -54,10 +54,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="clothgrad", description="Differentiable cloth simulation: run scenes and benchmarks."
+        prog="clothgrad", description="Differentiable cloth simulation: run scenes, experiments and benchmarks."
     )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_simulate(commands)
+    experiment = commands.add_parser("experiment", help="run one of the paper's experiments")
+    experiments = experiment.add_subparsers(dest="experiment", required=True, metavar="EXPERIMENT")
+    _add_experiment_ablation(experiments)
     bench = commands.add_parser("bench", help="run a benchmark")
     benchmarks = bench.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
     _add_bench_physics(benchmarks)
@@ -199,6 +202,46 @@ def _summary(
             "max": final.max(dim=0).values.tolist(),
         },
     }
+
+
+# ----------------------------------------------------------------------- experiment ablation
+def _add_experiment_ablation(experiments: argparse._SubParsersAction) -> None:
+    parser = experiments.add_parser(
+        "ablation",
+        help="backward-pass ablation, paper Table 1 (QR vs dense KKT gradient of the zone QPs)",
+        description="Crumpled cloth in the pyramid: backpropagate mean |x| through a step and time "
+        "every impact-zone QP backward with the paper's QR method and with the dense KKT baseline; "
+        "print the table beside the paper's, write JSON and a plot.",
+    )
+    parser.add_argument(
+        "--resolutions", type=int, nargs="+", choices=[8, 16, 32, 64], default=None,
+        help="pyramid resolutions (default: 16 32 64; --quick: 8)",
+    )
+    parser.add_argument("--steps", type=_positive_int, default=1, help="steps before the loss (default: 1)")
+    parser.add_argument("--repeats", type=_positive_int, default=3, help="timings per QP and mode; the fastest counts")
+    parser.add_argument(
+        "--repulsion", action=argparse.BooleanOptionalAction, default=True,
+        help="keep the scene's proximity repulsion (--no-repulsion: every contact is an impact, "
+        "which gives zones as large as the paper's)",
+    )
+    parser.add_argument("--quick", action="store_true", help="a seconds-long run: resolution 8, one timing")
+    parser.add_argument("--json", type=Path, default=Path("results/ablation.json"), help="result file")
+    parser.add_argument("--plot", type=Path, default=None, help="plot file (default: the JSON path with .png)")
+    parser.set_defaults(run=_run_experiment_ablation)
+
+
+def _run_experiment_ablation(args: argparse.Namespace) -> int:
+    from clothgrad.experiments.ablation import format_table, run_ablation
+
+    resolutions = args.resolutions or ([8] if args.quick else [16, 32, 64])
+    plot = args.plot or args.json.with_suffix(".png")
+    result = run_ablation(
+        tuple(resolutions), steps=args.steps, repeats=1 if args.quick else args.repeats, repulsion=args.repulsion,
+        json_path=args.json, plot_path=plot, command=args.command_line,
+    )
+    print(format_table(result))
+    print(f"wrote {args.json} and {plot}")
+    return 0
 
 
 # ---------------------------------------------------------------------------- bench physics

@@ -23,6 +23,7 @@ from clothgrad.validation import check_tensor
 
 ForceSchedule = Union[torch.Tensor, Callable[[int, State], torch.Tensor], None]
 TargetSchedule = Union[torch.Tensor, Callable[[int], torch.Tensor], None]
+ObstacleSchedule = Union[torch.Tensor, Callable[[int], torch.Tensor], None]
 
 
 class Simulator:
@@ -30,14 +31,20 @@ class Simulator:
 
     Builds the static data once (topology, rest shape, masses, block pattern, kernels); ``step``
     maps a ``State`` to the next, ``rollout`` runs many steps. Gradients flow to the initial
-    state, every ``Params`` field, control forces and handle targets.
+    state, every ``Params`` field, control forces, handle targets and obstacle positions, through
+    the implicit solve and through the collision response (repulsion, friction and the impact-zone
+    QPs with their contact geometry).
 
     Args:
         scene: The scene (``clothgrad.load_scene``).
         dtype: ``torch.float64`` (default; needed for gradient checks) or ``torch.float32``.
         device: Torch device of all tensors.
         max_speed: A vertex faster than this [m/s] counts as a blow-up.
-        collision_backward: Backward mode of the collision response (``"qr"`` or ``"kkt"``).
+        collision_backward: Backward mode of the impact-zone QPs: ``"qr"`` (the paper's method)
+            or ``"kkt"`` (the dense baseline); they give the same gradient.
+        contact_gradients: ``"full"`` (default) differentiates everything; ``"original"``
+            reproduces the original code's cuts: impact times held constant, repulsion and
+            friction constants of the backward pass.
         initial_intersections: What to do when the scene's initial state has edge–triangle
             crossings (impact zones cannot undo them): ``"error"`` (default) or ``"warn"``.
             The original work's crumpled 64 × 64 pyramid state has one self-intersection.
@@ -52,6 +59,7 @@ class Simulator:
         max_speed: float = 1e3,
         collision_backward: Literal["qr", "kkt"] = "qr",
         initial_intersections: Literal["error", "warn"] = "error",
+        contact_gradients: Literal["full", "original"] = "full",
     ):
         if not isinstance(scene, Scene):
             raise TypeError(f"scene must be a clothgrad Scene (see clothgrad.load_scene), got {type(scene).__name__}")
@@ -65,18 +73,23 @@ class Simulator:
             raise ValueError(f"initial_intersections must be 'error' or 'warn', got {initial_intersections!r}")
         if collision_backward not in ("qr", "kkt"):
             raise ValueError(f"collision_backward must be 'qr' or 'kkt', got {collision_backward!r}")
+        if contact_gradients not in ("full", "original"):
+            raise ValueError(f"contact_gradients must be 'full' or 'original', got {contact_gradients!r}")
         self.scene = scene
         self.dtype = dtype
         self.device = torch.device(device)
         self.max_speed = float(max_speed)
         self.collision_backward = collision_backward
+        self.contact_gradients = contact_gradients
         self.model = Model(scene, dtype=dtype, device=self.device)
         self.collisions_enabled = "collision" not in scene.disable
         self._detector = ImpactDetector(self.model.primitives) if self.collisions_enabled else None
         self._response = ResponseSettings(
-            thickness=scene.magic.projection_thickness, backward=collision_backward
+            thickness=scene.magic.projection_thickness,
+            backward=collision_backward,
+            time_gradient=contact_gradients == "full",
         )
-        self._stats: dict[str, list] = _empty_stats()
+        self._stats: dict[int, dict] = {}
         self._last_close_pairs = 0
         if self._detector is not None:
             self._check_start_is_intersection_free(initial_intersections)
@@ -107,9 +120,19 @@ class Simulator:
         """All obstacles' faces, concatenated, int64 [Fo, 3] (rows of ``obstacle_vertices``)."""
         return self.model.obstacle_faces
 
+    @property
+    def num_obstacle_vertices(self) -> int:
+        """Number of obstacle vertices Vo (all obstacles)."""
+        return self.model.obstacle_vertex_count
+
     def obstacle_vertices(self, step: int) -> torch.Tensor:
         """Obstacle vertex positions [m], [Vo, 3], at time ``step · dt`` (scripted motion)."""
         return self.model.obstacle_vertices(step * self.dt)
+
+    def obstacle_trajectory(self, num_steps: int) -> torch.Tensor:
+        """Scripted obstacle positions at steps ``0 … num_steps`` [m], [num_steps + 1, Vo, 3]
+        (a starting point for an ``obstacle_vertices`` input to optimize)."""
+        return torch.stack([self.obstacle_vertices(k) for k in range(num_steps + 1)])
 
     @property
     def params(self) -> Params:
@@ -147,6 +170,7 @@ class Simulator:
         params: Params | None = None,
         forces: torch.Tensor | None = None,
         handle_targets: torch.Tensor | None = None,
+        obstacle_vertices: torch.Tensor | None = None,
     ) -> State:
         """Advance one time step.
 
@@ -156,6 +180,8 @@ class Simulator:
             forces: External control force per vertex [N], [V, 3].
             handle_targets: Handle target positions [m], [N, 3] (default: scripted, evaluated
                 at the end of the step).
+            obstacle_vertices: Obstacle positions at the start and at the end of the step [m],
+                [2, Vo, 3] (default: scripted). Obstacles move linearly within the step.
 
         Returns:
             The next state.
@@ -165,7 +191,9 @@ class Simulator:
         """
         params = self._checked_params(params)
         self._check_state(state)
-        return self._step(state, params, forces, handle_targets)
+        if obstacle_vertices is not None:
+            self._check_obstacles(obstacle_vertices, 1)
+        return self._step(state, params, forces, handle_targets, obstacle_vertices)
 
     def rollout(
         self,
@@ -175,6 +203,7 @@ class Simulator:
         params: Params | None = None,
         forces: ForceSchedule = None,
         handle_targets: TargetSchedule = None,
+        obstacle_vertices: ObstacleSchedule = None,
         checkpoint_every: int | None = None,
     ) -> torch.Tensor:
         """Run ``num_steps`` steps and return every position.
@@ -187,6 +216,9 @@ class Simulator:
                 ``(step, state) -> [V, 3]`` (e.g. a policy), or ``None``.
             handle_targets: Handle targets [m]: a tensor [T, N, 3], a callable
                 ``step -> [N, 3]``, or ``None`` for the scripted motion.
+            obstacle_vertices: Obstacle positions [m] at steps ``0 … T``: a tensor
+                [T + 1, Vo, 3], a callable ``step -> [Vo, 3]``, or ``None`` for the scripted
+                motion (``obstacle_trajectory``). Differentiable.
             checkpoint_every: Store only every K-th state for backward and recompute the
                 steps between (memory grows with T / K + K instead of T).
 
@@ -205,14 +237,16 @@ class Simulator:
         if isinstance(handle_targets, torch.Tensor):
             shape = (num_steps, self.model.handle_count, 3)
             check_tensor("handle_targets", handle_targets, shape, dtype=self.dtype, device=self.device)
+        if isinstance(obstacle_vertices, torch.Tensor):
+            self._check_obstacles(obstacle_vertices, num_steps)
 
-        self._stats = _empty_stats()
+        self._stats = {}
         positions = [state.x]
         segment = checkpoint_every or num_steps
         done = 0
         while done < num_steps:
             count = min(segment, num_steps - done)
-            run = _Segment(self, done, count, forces, handle_targets, state.step)
+            run = _Segment(self, done, count, forces, handle_targets, obstacle_vertices, state.step)
             if checkpoint_every is None:
                 xs, v = run(state.x, state.v, *params.tensors())
             else:
@@ -224,7 +258,8 @@ class Simulator:
 
     # ------------------------------------------------------------------------------ internals
     def _step(
-        self, state: State, params: Params, forces: torch.Tensor | None, handle_targets: torch.Tensor | None
+        self, state: State, params: Params, forces: torch.Tensor | None, handle_targets: torch.Tensor | None,
+        obstacle_vertices: torch.Tensor | None = None,
     ) -> State:
         n = state.step
         if forces is not None:
@@ -234,7 +269,10 @@ class Simulator:
         else:
             shape = (self.model.handle_count, 3)
             check_tensor("handle_targets", handle_targets, shape, dtype=self.dtype, device=self.device)
-        obstacle_start, obstacle_end = self.obstacle_vertices(n), self.obstacle_vertices(n + 1)
+        if obstacle_vertices is None:
+            obstacle_start, obstacle_end = self.obstacle_vertices(n), self.obstacle_vertices(n + 1)
+        else:
+            obstacle_start, obstacle_end = obstacle_vertices.unbind(0)
         obstacle_velocity = (obstacle_end - obstacle_start) / self.dt
         inputs = StepInputs(
             dt=self.dt,
@@ -244,16 +282,19 @@ class Simulator:
             contacts=self._close_pairs(state.x, obstacle_start),
             obstacle_positions=obstacle_start,
             obstacle_velocities=obstacle_velocity,
+            contact_gradients=self.contact_gradients == "full",
         )
         clock = time.perf_counter()
         try:
             x, v = implicit_euler_step(self.model, state.x, state.v, params, inputs)
         except FloatingPointError as error:
             raise SimulationError(n, str(error)) from error
-        self._stats["physics_seconds"].append(time.perf_counter() - clock)
+        record = {"physics_seconds": time.perf_counter() - clock}
         self._check_blow_up(n, x, v)
         if self._detector is not None:
-            x, v = self._respond(state, x, v, params, obstacle_start, obstacle_end)
+            x, v = self._respond(state, x, v, params, obstacle_start, obstacle_end, record)
+        # keyed by step: a checkpointed segment recomputed in backward overwrites its records
+        self._stats[n] = record
         return State(x=x, v=v, step=n + 1)
 
     def _check_start_is_intersection_free(self, action: str) -> None:
@@ -288,7 +329,7 @@ class Simulator:
 
     def _respond(
         self, state: State, x_tilde: torch.Tensor, v: torch.Tensor, params: Params,
-        obstacle_start: torch.Tensor, obstacle_end: torch.Tensor,
+        obstacle_start: torch.Tensor, obstacle_end: torch.Tensor, record: dict,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Impact zones: candidate positions → collision-free positions, velocities from them
         (unchanged where no impact was found)."""
@@ -296,25 +337,13 @@ class Simulator:
         x, stats = resolve_impacts(
             self._detector, state.x, x_tilde, obstacle_start, obstacle_end, mass, self._response, step=state.step,
         )
-        record = self._stats
-        record["impacts"].append(stats.impacts)
-        record["zones"].append(stats.zones)
-        record["zone_iterations"].append(stats.zone_iterations)
-        record["qp_sizes"].append(stats.qp_sizes)
-        record["rigid_zones"].append(stats.rigid_zones)
-        record["proximity_pairs"].append(self._last_close_pairs)
-        record["detection_seconds"].append(stats.detection_seconds)
-        record["qp_seconds"].append(stats.qp_seconds)
+        record.update(
+            impacts=stats.impacts, zones=stats.zones, zone_iterations=stats.zone_iterations,
+            qp_sizes=stats.qp_sizes, rigid_zones=stats.rigid_zones, proximity_pairs=self._last_close_pairs,
+            detection_seconds=stats.detection_seconds, qp_seconds=stats.qp_seconds,
+        )
         if stats.impacts == 0:
             return x_tilde, v
-        if x_tilde.requires_grad:
-            warnings.warn(
-                "clothgrad: the gradient through this step's impact-zone response treats the impact "
-                "geometry (normals, barycentric weights, impact times) as constant; it is exact only "
-                "for impacts whose constraint rows do not depend on positions (e.g. a cloth vertex on "
-                "a static obstacle face)",
-                stacklevel=3,
-            )
         return x, (x - state.x) / self.dt
 
     def stats(self) -> dict[str, list]:
@@ -327,7 +356,8 @@ class Simulator:
             thickness at the start of the step), and wall times [s]: ``physics_seconds`` (implicit step),
             ``detection_seconds`` (broad + narrow phase), ``qp_seconds`` (zone QPs).
         """
-        return {k: list(v) for k, v in self._stats.items()}
+        steps = sorted(self._stats)
+        return {key: [self._stats[n].get(key, _NO_COLLISIONS.get(key)) for n in steps] for key in _STAT_KEYS}
 
     def _check_blow_up(self, step: int, x: torch.Tensor, v: torch.Tensor) -> None:
         if not bool(torch.isfinite(x).all() and torch.isfinite(v).all()):
@@ -335,6 +365,10 @@ class Simulator:
         speed = float(v.detach().norm(dim=1).max()) if v.shape[0] else 0.0
         if speed > self.max_speed:
             raise SimulationError(step, f"runaway velocity {speed:.3g} m/s > max_speed {self.max_speed:.3g} m/s")
+
+    def _check_obstacles(self, positions: torch.Tensor, num_steps: int) -> None:
+        shape = (num_steps + 1, self.num_obstacle_vertices, 3)
+        check_tensor("obstacle_vertices", positions, shape, dtype=self.dtype, device=self.device)
 
     def _check_state(self, state: State) -> None:
         if not isinstance(state, State):
@@ -363,10 +397,11 @@ class Simulator:
         return params
 
 
-def _empty_stats() -> dict[str, list]:
-    keys = ("impacts", "zones", "zone_iterations", "qp_sizes", "rigid_zones", "proximity_pairs",
-            "physics_seconds", "detection_seconds", "qp_seconds")
-    return {k: [] for k in keys}
+_STAT_KEYS = ("impacts", "zones", "zone_iterations", "qp_sizes", "rigid_zones", "proximity_pairs",
+              "physics_seconds", "detection_seconds", "qp_seconds")
+# what a step records for the collision keys when the scene has collisions disabled
+_NO_COLLISIONS = {"impacts": 0, "zones": 0, "zone_iterations": 0, "qp_sizes": [], "rigid_zones": 0,
+                  "proximity_pairs": 0, "detection_seconds": 0.0, "qp_seconds": 0.0}
 
 
 class _Segment:
@@ -376,9 +411,12 @@ class _Segment:
     count of the segment's first state.
     """
 
-    def __init__(self, sim: Simulator, offset: int, count: int, forces: ForceSchedule, targets: TargetSchedule, start: int):
+    def __init__(
+        self, sim: Simulator, offset: int, count: int, forces: ForceSchedule, targets: TargetSchedule,
+        obstacles: ObstacleSchedule, start: int,
+    ):
         self.sim, self.offset, self.count = sim, offset, count
-        self.forces, self.targets, self.start = forces, targets, start
+        self.forces, self.targets, self.obstacles, self.start = forces, targets, obstacles, start
 
     def __call__(self, x: torch.Tensor, v: torch.Tensor, *param_tensors: torch.Tensor):
         params = Params.from_tensors(param_tensors)
@@ -393,6 +431,11 @@ class _Segment:
                 t = self.targets(k)
             else:
                 t = None if self.targets is None else self.targets[k]
-            state = self.sim._step(state, params, f, t)
+            if callable(self.obstacles):
+                o = torch.stack([self.obstacles(k), self.obstacles(k + 1)])
+                self.sim._check_obstacles(o, 1)
+            else:
+                o = None if self.obstacles is None else self.obstacles[k : k + 2]
+            state = self.sim._step(state, params, f, t, o)
             xs.append(state.x)
         return torch.stack(xs), state.v

@@ -68,3 +68,22 @@ def test_bench_collisions_reports_impacts_and_time_shares(tmp_path: Path):
     assert case["resolution"] == 8 and case["vertices"] == 81
     assert case["impacts_mean"] > 0 and case["zones_mean"] >= 1
     assert 0 < case["physics_share"] + case["detection_share"] + case["qp_share"] <= 1.0 + 1e-9
+
+
+def test_experiment_ablation_quick_writes_table_json_and_plot(tmp_path: Path, capsys):
+    """``experiment ablation --quick`` prints the table beside the paper's and writes the
+    documented JSON fields and a plot; both backward modes agree."""
+    path = tmp_path / "ablation.json"
+    assert main(["experiment", "ablation", "--quick", "--json", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "paper (Liang et al. 2019, Table 1)" in out and "8x8" in out
+    result = json.loads(path.read_text())
+    (case,) = result["cases"]
+    assert case["resolution"] == 8 and case["num_qps"] >= 1
+    for mode in ("kkt", "qr"):
+        assert set(case[mode]) == {"matrix_size_mean", "matrix_size_std", "runtime_mean", "runtime_std"}
+        assert case[mode]["runtime_mean"] > 0
+    assert case["kkt"]["matrix_size_mean"] > case["qr"]["matrix_size_mean"]
+    assert case["speedup_size"] > 1 and case["speedup_runtime"] > 0
+    assert case["gradient_difference"] < 1e-8
+    assert path.with_suffix(".png").stat().st_size > 0

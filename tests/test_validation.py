@@ -10,7 +10,7 @@ import torch
 
 import clothgrad as cg
 from clothgrad.mesh import TriMesh, grid_mesh
-from clothgrad.scene.spec import ClothSpec, Scene
+from clothgrad.scene.spec import ClothSpec, ObstacleSpec, Scene
 
 from conftest import gray_interlock, hanging_sheet
 
@@ -78,6 +78,22 @@ def test_bad_forces_and_targets(sim):
         sim.rollout(3, checkpoint_every=0)
 
 
+def test_bad_obstacle_positions():
+    """Obstacle positions must be [2, Vo, 3] for a step, [T + 1, Vo, 3] for a rollout, finite."""
+    plane = TriMesh(vertices=np.array([[-1.0, -1, -0.1], [1, -1, -0.1], [1, 1, -0.1], [-1, 1, -0.1]]),
+                    faces=np.array([[0, 1, 2], [0, 2, 3]]), name="plane")
+    sim = cg.Simulator(scene_with_mesh(grid_mesh(2, 2, width=0.2, height=0.2), obstacles=(ObstacleSpec(mesh=plane),)))
+    state = sim.initial_state()
+    with pytest.raises(ValueError, match=r"obstacle_vertices must have shape \[2, 4, 3\]"):
+        sim.step(state, obstacle_vertices=torch.zeros(1, 4, 3, dtype=F64))
+    with pytest.raises(ValueError, match=r"obstacle_vertices must have shape \[4, 4, 3\]"):
+        sim.rollout(3, obstacle_vertices=sim.obstacle_trajectory(2))
+    trajectory = sim.obstacle_trajectory(3)
+    trajectory[1, 0, 2] = float("nan")
+    with pytest.raises(ValueError, match="obstacle_vertices contains NaN"):
+        sim.rollout(3, obstacle_vertices=trajectory)
+
+
 def test_bad_simulator_options():
     """Unsupported dtype, non-positive dt and unknown backward modes are rejected."""
     scene = hanging_sheet(2)
@@ -89,6 +105,8 @@ def test_bad_simulator_options():
         cg.Simulator(dataclasses.replace(scene, dt=-0.01))
     with pytest.raises(ValueError, match="collision_backward"):
         cg.Simulator(scene, collision_backward="adjoint")
+    with pytest.raises(ValueError, match="contact_gradients"):
+        cg.Simulator(scene, contact_gradients="none")
     with pytest.raises(TypeError, match="Scene"):
         cg.Simulator("wind")
 

@@ -23,6 +23,7 @@ from scipy.sparse.csgraph import connected_components
 import torch
 
 from clothgrad.collision.detect import ImpactDetector, Impacts
+from clothgrad.response.constraints import ImpactGeometry, impact_geometry, zone_constraints
 from clothgrad.response.qp import zone_qp
 
 
@@ -68,11 +69,13 @@ class ResponseSettings:
             the step at least δ apart.
         max_iterations: Impact-zone iterations before the rigid fallback.
         backward: QP backward mode, ``"qr"`` or ``"kkt"``.
+        time_gradient: Differentiate the impact times (``False``: the original code's cut).
     """
 
     thickness: float
     max_iterations: int = 30
     backward: str = "qr"
+    time_gradient: bool = True
 
     @property
     def detection_thickness(self) -> float:
@@ -107,23 +110,26 @@ def resolve_impacts(
         step: Step index (for error messages).
 
     Returns:
-        Collision-free end positions [V, 3] (differentiable in ``x_tilde`` through each zone's
-        QP), and statistics.
+        Collision-free end positions [V, 3] and statistics. The positions are differentiable in
+        every input: through each zone's QP (target, masses) and through its constraints, whose
+        geometry depends on ``x0``, the obstacle positions and the iterate each impact was
+        detected with (``response.constraints``).
     """
     stats = ResponseStats()
     vertex_count = x0.shape[0]
-    start = torch.cat([x0, obstacle0]).detach()
+    start = torch.cat([x0, obstacle0])
     z = x_tilde
     found: list[Impacts] = []
+    geometry: list[ImpactGeometry] = []
     seen: set[tuple[bool, int, int]] = set()
     previous_end: torch.Tensor | None = None
     for iteration in range(settings.max_iterations + 1):
         clock = time.perf_counter()
-        end = torch.cat([z, obstacle1]).detach()
+        end = torch.cat([z, obstacle1])
         # after the first pass only pairs with a vertex moved by the last zone solves can change
-        moved = None if previous_end is None else (end != previous_end).any(1)
-        detected = detector.find(start, end, settings.detection_thickness, moved=moved)
-        previous_end = end
+        moved = None if previous_end is None else (end.detach() != previous_end).any(1)
+        detected = detector.find(start.detach(), end.detach(), settings.detection_thickness, moved=moved)
+        previous_end = end.detach()
         stats.detection_seconds += time.perf_counter() - clock
         new = _new_or_violated(detected, seen, z, obstacle1, settings.thickness)
         stats.zone_iterations = iteration
@@ -132,12 +138,15 @@ def resolve_impacts(
         if iteration == settings.max_iterations:
             break
         found.append(new)
+        geometry.append(
+            impact_geometry(new, start, end, settings.detection_thickness, time_gradient=settings.time_gradient)
+        )
         impacts = Impacts.concatenate(found)
         stats.impacts = impacts.count
         zones = _zones(impacts, vertex_count)
         stats.zones = len(zones)
         clock = time.perf_counter()
-        z = _solve_zones(z, x_tilde, zones, impacts, obstacle1, mass, settings, stats)
+        z = _solve_zones(x_tilde, zones, impacts, ImpactGeometry.concatenate(geometry), obstacle1, mass, settings, stats)
         stats.qp_seconds += time.perf_counter() - clock
     # rigid fallback: freeze (at their collision-free start positions) the zones still in contact
     zones = _zones(Impacts.concatenate(found + [new]), vertex_count)
@@ -209,43 +218,26 @@ def _zone_vertices_touched(impacts: Impacts, zones, vertex_count: int) -> np.nda
     return touched
 
 
-def _solve_zones(z, x_tilde, zones, impacts: Impacts, obstacle1, mass, settings: ResponseSettings, stats: ResponseStats):
+def _solve_zones(
+    x_tilde: torch.Tensor, zones, impacts: Impacts, geometry: ImpactGeometry, obstacle1: torch.Tensor,
+    mass: torch.Tensor, settings: ResponseSettings, stats: ResponseStats,
+) -> torch.Tensor:
+    """Each zone's QP from the target ``x_tilde`` with all of the zone's impacts so far."""
     vertex_count = x_tilde.shape[0]
-    updated = z
+    updated = x_tilde
     for zone_vertices, zone_impacts in zones:
-        index = torch.as_tensor(zone_vertices, device=z.device)
-        local = torch.full((vertex_count,), -1, dtype=torch.int64, device=z.device)
-        local[index] = torch.arange(index.shape[0], device=z.device)
-        g, h = _constraints(impacts, torch.as_tensor(zone_impacts, device=z.device), local, obstacle1, settings.thickness, len(zone_vertices))
-        zone_mass = mass[index].detach()
+        index = torch.as_tensor(zone_vertices, device=x_tilde.device)
+        rows = torch.as_tensor(zone_impacts, device=x_tilde.device)
+        local = torch.full((vertex_count,), -1, dtype=torch.int64, device=x_tilde.device)
+        local[index] = torch.arange(index.shape[0], device=x_tilde.device)
+        g, h = zone_constraints(impacts.select(rows), geometry.select(rows), local, obstacle1, settings.thickness, len(zone_vertices))
+        zone_mass = mass[index]
         w = (zone_mass * (1.0 / zone_mass).mean()).repeat_interleave(3)
         target = x_tilde[index].reshape(-1).to(torch.float64)
         solution = zone_qp(target, g.to(torch.float64), h.to(torch.float64), w.to(torch.float64), mode=settings.backward)
-        solution = solution.to(x_tilde.dtype)
         stats.qp_sizes.append((int(g.shape[1]), int(g.shape[0])))
-        updated = updated.index_copy(0, index, solution.reshape(-1, 3))
+        updated = updated.index_copy(0, index, solution.to(x_tilde.dtype).reshape(-1, 3))
     return updated
-
-
-def _constraints(impacts: Impacts, rows: torch.Tensor, local: torch.Tensor, obstacle1: torch.Tensor, thickness: float, zone_size: int):
-    """``G`` [m, 3 n] and ``h`` [m] of a zone: ``G z + h <= 0`` ⇔ ``Σ_k w_k n·x_k >= δ``."""
-    vertex_count = local.shape[0]
-    verts = impacts.vertices[rows]
-    weights = impacts.weights[rows]
-    normal = impacts.normal[rows]
-    m = rows.shape[0]
-    g = normal.new_zeros(m, zone_size, 3)
-    free = verts < vertex_count
-    rows_idx = torch.arange(m, device=verts.device)[:, None].expand(-1, 4)
-    cols = local[verts.clamp(max=vertex_count - 1)]
-    contrib = -(weights[:, :, None] * normal[:, None, :])  # [m, 4, 3]
-    g.index_put_((rows_idx[free], cols[free]), contrib[free], accumulate=True)
-    # obstacle vertices are fixed: their terms move into h (cloth rows of the padding are unused)
-    padded = torch.cat([obstacle1.new_zeros(vertex_count, 3), obstacle1])
-    fixed_positions = padded[verts]
-    fixed_term = (weights * (normal[:, None, :] * fixed_positions).sum(-1) * (~free)).sum(1)
-    h = thickness - fixed_term
-    return g.reshape(m, 3 * zone_size), h
 
 
 def _dump(step, x0, x_tilde, obstacle0, obstacle1, mass) -> str:

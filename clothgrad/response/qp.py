@@ -17,7 +17,7 @@ column in the span of the passive ones has zero gradient and cannot enter), whic
 dependent impacts (a singular ``G W⁻¹ Gᵀ``) harmless.
 
 **Backward.** ``qp_backward_qr`` is the paper's method (a thin, column-pivoted QR of the kept
-constraints, size k); ``qp_backward_kkt`` is the OptNet-style baseline, one dense solve of the full
+constraints, size k, on the coordinates they touch); ``qp_backward_kkt`` is the OptNet-style baseline, one dense solve of the full
 (n + m) × (n + m) system of the paper's eq. 13. Both return the gradients with respect to ``x̃``,
 ``G``, ``h`` and the weights ``w``. ``ZoneQP`` wraps forward and backward as a
 ``torch.autograd.Function``.
@@ -26,6 +26,8 @@ constraints, size k); ``qp_backward_kkt`` is the OptNet-style baseline, one dens
 from __future__ import annotations
 
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Literal
 
@@ -478,20 +480,26 @@ def qp_backward_qr(
     # λ and μ divided by d, undone below.
     B = G[kept].T * inv_sqrt_w[:, None]
     scale = np.linalg.norm(B, axis=0)
-    Q, R, pivots = sla.qr(B / scale, mode="economic", pivoting=True, check_finite=False)
+    B = B / scale
+    lam_scaled = lam[kept] * scale
+    # only the coordinates the kept constraints touch enter the QR (Q is zero on the others),
+    # which stays in LAPACK's Householder form: Q is applied, never formed
+    rows = np.flatnonzero((B != 0).any(1))
+    (reflectors, tau), R, pivots = sla.qr(B[rows], mode="raw", pivoting=True, check_finite=False)
     diag = np.abs(np.diag(R))
     rank = int(np.count_nonzero(diag > rank_tol * diag[0]))
-    Q1, R1, R2 = Q[:, :rank], R[:rank, :rank], R[:rank, rank:]
-    lam_scaled = lam[kept][pivots] * scale[pivots]
-    lam_transferred = lam_scaled[:rank] + sla.solve_triangular(R1, R2 @ lam_scaled[rank:], check_finite=False)
-    projection = Q1.T @ q
-    dz = (q - Q1 @ projection) * inv_sqrt_w
-    mu = sla.solve_triangular(R1, projection, check_finite=False)
-    independent = kept[pivots[:rank]]
-    mu = mu / scale[pivots[:rank]]
-    lam_independent = lam_transferred / scale[pivots[:rank]]
-    grad_G[independent] = -np.outer(mu, sol.z) - np.outer(lam_independent, dz)
-    grad_h[independent] = -mu
+    R1, R2 = R[:rank, :rank], R[:rank, rank:]
+    independent = pivots[:rank]
+    lam_transferred = lam_scaled[independent] + sla.solve_triangular(R1, R2 @ lam_scaled[pivots[rank:]], check_finite=False)
+    rotated = _apply_q(reflectors, tau, q[rows], transpose=True)  # Qᵀ q
+    mu = sla.solve_triangular(R1, rotated[:rank], check_finite=False)
+    rotated[rank:] = 0.0
+    projected = q.copy()
+    projected[rows] -= _apply_q(reflectors, tau, rotated, transpose=False)  # Q1 Q1ᵀ q
+    dz = projected * inv_sqrt_w
+    mu = mu / scale[independent]
+    grad_G[kept[independent]] = -np.outer(mu, sol.z) - np.outer(lam_transferred / scale[independent], dz)
+    grad_h[kept[independent]] = -mu
     return QPGradient(
         x_tilde=w_diag * dz, G=grad_G, h=grad_h, w_diag=-dz * (sol.z - x_tilde), system_size=rank
     )
@@ -548,7 +556,47 @@ def qp_backward_kkt(sol: QPSolution, x_tilde, w_diag, G, h, grad_z) -> QPGradien
     )
 
 
+def _apply_q(reflectors: np.ndarray, tau: np.ndarray, vector: np.ndarray, *, transpose: bool) -> np.ndarray:
+    """``Q v`` or ``Qᵀ v`` for the Q of a raw (Householder) QR factorization (LAPACK ``ormqr``)."""
+    result, _, info = sla.lapack.dormqr(
+        "L", "T" if transpose else "N", reflectors[:, : tau.size], tau, vector[:, None], max(64, tau.size), overwrite_c=0
+    )
+    if info != 0:
+        raise RuntimeError(f"LAPACK dormqr failed with info={info}")
+    return result[:, 0]
+
+
 _BACKWARDS = {"qr": qp_backward_qr, "kkt": qp_backward_kkt}
+
+
+@dataclass(frozen=True)
+class RecordedBackward:
+    """One zone QP's backward call: its solution, problem data and ``∂L/∂z``, enough to rerun
+    either backward mode on the same data (``qp_backward_qr(sol, *problem, grad_z)``).
+
+    Attributes:
+        sol: The forward solution.
+        problem: ``(x_tilde [n], w_diag [n], G [m, n], h [m])``, float64 numpy arrays.
+        grad_z: ∂L/∂z [n], float64.
+    """
+
+    sol: QPSolution
+    problem: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    grad_z: np.ndarray
+
+
+_recordings: list[list[RecordedBackward]] = []
+
+
+@contextmanager
+def record_backwards() -> Iterator[list[RecordedBackward]]:
+    """Collect every ``ZoneQP`` backward call made inside the ``with`` block (for benchmarks)."""
+    recorded: list[RecordedBackward] = []
+    _recordings.append(recorded)
+    try:
+        yield recorded
+    finally:
+        _recordings.remove(recorded)
 
 
 class ZoneQP(torch.autograd.Function):
@@ -583,7 +631,10 @@ class ZoneQP(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_z):  # type: ignore[override]
-        grads = _BACKWARDS[ctx.mode](ctx.sol, *ctx.problem, grad_z.detach().cpu().numpy())
+        grad = grad_z.detach().cpu().numpy()
+        for recorded in _recordings:
+            recorded.append(RecordedBackward(sol=ctx.sol, problem=ctx.problem, grad_z=grad))
+        grads = _BACKWARDS[ctx.mode](ctx.sol, *ctx.problem, grad)
         like = dict(dtype=grad_z.dtype, device=grad_z.device)
         return (
             torch.as_tensor(grads.x_tilde, **like),

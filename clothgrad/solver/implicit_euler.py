@@ -38,6 +38,8 @@ class StepInputs:
         contacts: Close pairs for repulsion (found at the start of the step), or ``None``.
         obstacle_positions: Obstacle vertex positions at the start of the step [m], [Vo, 3].
         obstacle_velocities: Obstacle vertex velocities during the step [m/s], [Vo, 3].
+        contact_gradients: Differentiate repulsion and friction (``False``: their forces and
+            blocks are constants of the backward pass, the original code's cut).
     """
 
     dt: float
@@ -47,6 +49,7 @@ class StepInputs:
     contacts: ContactPairs | None = None
     obstacle_positions: torch.Tensor | None = None
     obstacle_velocities: torch.Tensor | None = None
+    contact_gradients: bool = True
 
 
 def implicit_euler_step(
@@ -111,11 +114,13 @@ def _add_contacts(model: Model, x, v, mass, inputs: StepInputs, force, jx_v, mat
     contacts = inputs.contacts
     scene = model.scene
     positions = torch.cat([x, inputs.obstacle_positions])
+    velocities = torch.cat([v, inputs.obstacle_velocities])
+    inverse_mass = torch.cat([1.0 / mass, mass.new_zeros(model.obstacle_vertex_count)])
+    if not inputs.contact_gradients:
+        positions, velocities, inverse_mass = positions.detach(), velocities.detach(), inverse_mass.detach()
     repulsion = repulsion_forces(positions, contacts, scene.magic.repulsion_thickness)
     verts = contacts.vertices
     free = verts < model.vertex_count
-    velocities = torch.cat([v, inputs.obstacle_velocities])
-    inverse_mass = torch.cat([1.0 / mass, mass.new_zeros(model.obstacle_vertex_count)])
     mu = torch.where(free.all(1), scene.friction, scene.obstacle_friction).to(x.dtype)
     friction_f, friction_jv = friction_forces(
         velocities, verts, repulsion.weights, repulsion.normal, repulsion.magnitude, mu, inverse_mass, h

@@ -37,10 +37,11 @@ def sheet(cells: int, size: float, *, origin=(0.0, 0.0, 0.0), velocity=(0.0, 0.0
     return mesh
 
 
-def scene(cloth: TriMesh, obstacles=(), handles=(), dt=0.01, gravity=(0, 0, -9.8)) -> Scene:
+def scene(cloth: TriMesh | tuple[TriMesh, ...], obstacles=(), handles=(), dt=0.01, gravity=(0, 0, -9.8)) -> Scene:
+    cloths = cloth if isinstance(cloth, tuple) else (cloth,)
     return Scene(
         dt=dt,
-        cloths=(ClothSpec(mesh=cloth, material=gray_interlock()),),
+        cloths=tuple(ClothSpec(mesh=c, material=gray_interlock()) for c in cloths),
         obstacles=tuple(ObstacleSpec(mesh=o) for o in obstacles),
         handles=tuple(handles),
         gravity=np.array(gravity, dtype=float),
@@ -74,6 +75,18 @@ def fold() -> Scene:
         where="fold",
     )
     return scene(cloth, obstacles=[plane(z=0.0)], handles=[HandleSpec(nodes=left, motion=motion)])
+
+
+def stacked_sheets() -> Scene:
+    """A 5×5 sheet dropped at 2 m/s onto another, resting one (cloth–cloth impacts in the first
+    step, no obstacles); the upper sheet is turned by 0.3 rad so that no edges are parallel."""
+    lower = sheet(5, 0.3, origin=(-0.15, -0.15, 0.003))
+    upper = sheet(5, 0.24, origin=(-0.12, -0.12, 0.0))
+    angle = 0.3
+    rotation = np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0.0, 0.0, 1.0]])
+    upper.vertices = upper.vertices @ rotation.T + np.array([0.0, 0.0, 0.015])
+    upper.velocities = np.tile([0.0, 0.0, -2.0], (upper.vertex_count, 1))
+    return scene((lower, upper))
 
 
 def with_dt(s: Scene, dt: float) -> Scene:

@@ -1,0 +1,231 @@
+"""Backward-pass ablation (paper §4.1, Table 1): the QR gradient of the impact-zone QPs against
+the dense KKT baseline.
+
+For each resolution the built-in ``pyramid`` scene (the original work's crumpled cloth in an
+upside-down pyramid) takes ``steps`` steps from its crumpled state; the loss ``mean |x|`` of the
+last positions is backpropagated once. Every zone QP's backward call is recorded (solution,
+problem data, incoming gradient) and then timed in both modes on exactly that data: ``kkt`` solves
+the full (n + m) × (n + m) system of the paper's eq. 13 with LAPACK's LU, ``qr`` the paper's thin
+QR of the kept constraints. Matrix sizes are n + m (kkt) and the number of kept independent
+constraints (qr). The whole backward is also run once per mode, and the two gradients of the loss
+with respect to the start positions are compared.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import statistics
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from clothgrad import Simulator, State, load_scene
+from clothgrad.benchmarks.environment import format_columns, library_versions, machine_info, write_json
+from clothgrad.response.qp import RecordedBackward, qp_backward_kkt, qp_backward_qr, record_backwards
+
+PAPER_TABLE_1 = {
+    16: {"kkt_size": "599 ± 76", "kkt_runtime": "0.33 ± 0.13", "qr_size": "66 ± 26", "qr_runtime": "0.013 ± 0.0019", "speedup_size": 8.9, "speedup_runtime": 25},
+    32: {"kkt_size": "1326 ± 23", "kkt_runtime": "1.2 ± 0.10", "qr_size": "97 ± 24", "qr_runtime": "0.011 ± 0.0023", "speedup_size": 13, "speedup_runtime": 112},
+    64: {"kkt_size": "2024 ± 274", "kkt_runtime": "4.6 ± 0.33", "qr_size": "242 ± 47", "qr_runtime": "0.072 ± 0.011", "speedup_size": 8.3, "speedup_runtime": 64},
+}
+"""The paper's Table 1 (matrix size, seconds per QP backward), for printing beside ours."""
+
+_COLUMNS = (
+    ("resolution", "res", "{}"),
+    ("num_qps", "QPs", "{}"),
+    ("kkt_size", "kkt size", "{}"),
+    ("kkt_runtime", "kkt runtime [s]", "{}"),
+    ("qr_size", "qr size", "{}"),
+    ("qr_runtime", "qr runtime [s]", "{}"),
+    ("speedup_size", "speedup size", "{:.1f}"),
+    ("speedup_runtime", "speedup runtime", "{:.1f}"),
+)
+
+
+def run_ablation(
+    resolutions: Sequence[int] = (16, 32, 64),
+    *,
+    steps: int = 1,
+    repeats: int = 3,
+    repulsion: bool = True,
+    json_path: str | os.PathLike | None = None,
+    plot_path: str | os.PathLike | None = None,
+    command: str | None = None,
+) -> dict[str, Any]:
+    """Run the ablation and return (and optionally save) its results.
+
+    Args:
+        resolutions: Pyramid cloth resolutions (8, 16, 32 or 64).
+        steps: Steps simulated before the loss (>= 1).
+        repeats: Timings per QP and mode; the fastest counts (the others are disturbed by the
+            machine, not by the method).
+        repulsion: Keep the scene's proximity repulsion and friction. Without them every
+            contact is an impact, which gives the large zones of the paper's measurements.
+        json_path: Where to write the JSON result.
+        plot_path: Where to write the PNG plot (runtime against matrix size, both modes).
+        command: The command line to record (default: ``sys.argv``).
+
+    Returns:
+        ``{"cases": [{resolution, num_qps, kkt: {matrix_size_mean, matrix_size_std,
+        runtime_mean, runtime_std}, qr: {...}, speedup_size, speedup_runtime,
+        gradient_difference, forward_s, backward_s, kkt_backward_s, impacts}, ...], "paper", "steps",
+        "repeats", "machine", "versions", "command"}``; runtimes in seconds per QP backward.
+    """
+    if not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"steps must be a positive int, got {steps!r}")
+    if not isinstance(repeats, int) or repeats < 1:
+        raise ValueError(f"repeats must be a positive int, got {repeats!r}")
+    cases, samples = [], {}
+    for resolution in resolutions:
+        case, recorded_sizes = _run_resolution(resolution, steps, repeats, repulsion)
+        cases.append(case)
+        samples[resolution] = recorded_sizes
+    result = {
+        "cases": cases,
+        "paper": {str(k): v for k, v in PAPER_TABLE_1.items()},
+        "steps": steps,
+        "repeats": repeats,
+        "repulsion": repulsion,
+        "machine": machine_info(),
+        "versions": library_versions(),
+        "command": " ".join(sys.argv) if command is None else command,
+    }
+    if json_path is not None:
+        write_json(json_path, result)
+    if plot_path is not None:
+        _plot(samples, plot_path)
+    return result
+
+
+def format_table(result: dict[str, Any]) -> str:
+    """Our table (mean ± std) followed by the paper's."""
+    ours = []
+    for case in result["cases"]:
+        ours.append({
+            "resolution": f"{case['resolution']}x{case['resolution']}",
+            "num_qps": case["num_qps"],
+            "kkt_size": _mean_std(case["kkt"]["matrix_size_mean"], case["kkt"]["matrix_size_std"], "{:.0f}"),
+            "kkt_runtime": _mean_std(case["kkt"]["runtime_mean"], case["kkt"]["runtime_std"], "{:.2g}"),
+            "qr_size": _mean_std(case["qr"]["matrix_size_mean"], case["qr"]["matrix_size_std"], "{:.0f}"),
+            "qr_runtime": _mean_std(case["qr"]["runtime_mean"], case["qr"]["runtime_std"], "{:.2g}"),
+            "speedup_size": case["speedup_size"],
+            "speedup_runtime": case["speedup_runtime"],
+        })
+    paper = [{"resolution": f"{r}x{r}", "num_qps": "-", **{k: v for k, v in row.items()}} for r, row in PAPER_TABLE_1.items()]
+    contact = "with repulsion" if result["repulsion"] else "without repulsion (every contact an impact)"
+    lines = [f"clothgrad (this machine; {result['steps']} step(s), {contact}):", format_columns(ours, _COLUMNS), "", "paper (Liang et al. 2019, Table 1):",
+             format_columns(paper, _COLUMNS)]
+    for case in result["cases"]:
+        lines.append(
+            f"{case['resolution']}x{case['resolution']}: {case['impacts']} impacts; forward {case['forward_s']:.2f} s, "
+            f"backward {case['backward_s']:.2f} s (qr) / {case['kkt_backward_s']:.2f} s (kkt); "
+            f"∂L/∂x0 of the two modes differs by {case['gradient_difference']:.1e} (relative to its largest entry)"
+        )
+    return "\n".join(lines)
+
+
+def _run_resolution(resolution: int, steps: int, repeats: int, repulsion: bool) -> tuple[dict[str, Any], dict[str, list]]:
+    scene = load_scene("pyramid", resolution=resolution)
+    if not repulsion:
+        scene = dataclasses.replace(scene, disable=scene.disable | {"proximity"})
+    gradients, timings = {}, {}
+    for mode in ("qr", "kkt"):
+        sim = Simulator(scene, collision_backward=mode, initial_intersections="warn")
+        state = sim.initial_state()
+        x0 = state.x.clone().requires_grad_(True)
+        clock = time.perf_counter()
+        xs = sim.rollout(steps, state=State(x=x0, v=state.v))
+        loss = xs[-1].abs().mean()
+        forward = time.perf_counter() - clock
+        with record_backwards() as calls:
+            clock = time.perf_counter()
+            loss.backward()
+            timings[mode] = (forward, time.perf_counter() - clock)
+        gradients[mode] = x0.grad
+        if mode == "qr":
+            recorded, impacts = calls, sum(sim.stats()["impacts"])
+    kkt_sizes, qr_sizes, kkt_times, qr_times = [], [], [], []
+    for call in recorded:
+        kkt, kkt_time = _timed(qp_backward_kkt, call, repeats)
+        qr, qr_time = _timed(qp_backward_qr, call, repeats)
+        kkt_sizes.append(kkt.system_size)
+        qr_sizes.append(qr.system_size)
+        kkt_times.append(kkt_time)
+        qr_times.append(qr_time)
+    scale = float(gradients["qr"].abs().max())
+    difference = float((gradients["qr"] - gradients["kkt"]).abs().max()) / scale if scale > 0 else 0.0
+    forward, backward = timings["qr"]
+    case = {
+        "resolution": resolution,
+        "num_qps": len(recorded),
+        "impacts": impacts,
+        "kkt": _summary(kkt_sizes, kkt_times),
+        "qr": _summary(qr_sizes, qr_times),
+        "speedup_size": _ratio(np.mean(kkt_sizes) if kkt_sizes else 0.0, np.mean(qr_sizes) if qr_sizes else 0.0),
+        "speedup_runtime": _ratio(np.mean(kkt_times) if kkt_times else 0.0, np.mean(qr_times) if qr_times else 0.0),
+        "gradient_difference": difference,
+        "forward_s": forward,
+        "backward_s": backward,
+        "kkt_backward_s": timings["kkt"][1],
+    }
+    return case, {"kkt_size": kkt_sizes, "kkt_time": kkt_times, "qr_size": qr_sizes, "qr_time": qr_times}
+
+
+def _timed(backward, call: RecordedBackward, repeats: int):
+    best = float("inf")
+    for _ in range(repeats):
+        clock = time.perf_counter()
+        result = backward(call.sol, *call.problem, call.grad_z)
+        best = min(best, time.perf_counter() - clock)
+    return result, best
+
+
+def _summary(sizes: list[int], times: list[float]) -> dict[str, float]:
+    def std(values):
+        return statistics.pstdev(values) if values else 0.0
+
+    return {
+        "matrix_size_mean": float(np.mean(sizes)) if sizes else 0.0,
+        "matrix_size_std": float(std(sizes)),
+        "runtime_mean": float(np.mean(times)) if times else 0.0,
+        "runtime_std": float(std(times)),
+    }
+
+
+def _ratio(a: float, b: float) -> float:
+    return float(a / b) if b > 0 else float("nan")
+
+
+def _mean_std(mean: float, std: float, fmt: str) -> str:
+    return f"{fmt.format(mean)} ± {fmt.format(std)}"
+
+
+def _plot(samples: dict[int, dict[str, list]], path: str | os.PathLike) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(figsize=(6, 4.5))
+    markers = dict(zip(sorted(samples), "os^D"))
+    for resolution, sample in sorted(samples.items()):
+        marker = markers[resolution]
+        axes.scatter(sample["kkt_size"], sample["kkt_time"], marker=marker, color="tab:red", s=14, alpha=0.7,
+                     label=f"kkt {resolution}x{resolution}")
+        axes.scatter(np.maximum(sample["qr_size"], 1), sample["qr_time"], marker=marker, color="tab:blue", s=14,
+                     alpha=0.7, label=f"qr {resolution}x{resolution}")
+    axes.set_xscale("log")
+    axes.set_yscale("log")
+    axes.set_xlabel("matrix size (kkt: n + m; qr: kept constraints)")
+    axes.set_ylabel("backward time per QP [s]")
+    axes.set_title("Impact-zone QP backward: QR (paper) vs dense KKT")
+    axes.legend(fontsize=7)
+    figure.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    figure.savefig(path, dpi=120)
+    plt.close(figure)

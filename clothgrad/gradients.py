@@ -1,0 +1,147 @@
+"""Gradient health checks for users: autograd against central finite differences.
+
+``gradcheck(loss, inputs)`` compares, for every named input, the directional derivative that
+autograd gives (``∇L · d``) with the central difference ``(L(x + h d) − L(x − h d)) / 2h`` along
+seeded random directions ``d`` scaled to the input's size, and reports the relative errors. Run it
+in float64: in float32 the difference quotient is dominated by round-off.
+
+Example::
+
+    sim = clothgrad.Simulator(clothgrad.load_scene("wind"))
+    state = sim.initial_state()
+    def loss(v0, density):
+        params = sim.default_params()
+        params.density = density
+        xs = sim.rollout(10, state=clothgrad.State(x=state.x, v=v0), params=params)
+        return xs[-1, :, 2].mean()
+    print(clothgrad.gradcheck(loss, {"v0": state.v, "density": sim.default_params().density}))
+
+A simulation with contact is piecewise smooth: the check is meaningful where the perturbation
+does not change which impacts happen (``h`` small enough, configurations not degenerate).
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class DirectionCheck:
+    """One direction's comparison.
+
+    Attributes:
+        analytic: Autograd's directional derivative ``∇L · d``.
+        numeric: The central difference along ``d``.
+        relative_error: ``|analytic − numeric| / max(|analytic|, |numeric|)`` (0 when both are 0).
+    """
+
+    analytic: float
+    numeric: float
+    relative_error: float
+
+
+@dataclass(frozen=True)
+class GradientReport:
+    """The result of ``gradcheck``: per input name, one ``DirectionCheck`` per direction.
+
+    Attributes:
+        checks: ``{name: [DirectionCheck, ...]}``.
+        tolerance: The relative error ``ok`` accepts.
+    """
+
+    checks: dict[str, list[DirectionCheck]]
+    tolerance: float
+
+    def max_error(self, name: str) -> float:
+        """Largest relative error of one input over its directions."""
+        return max(c.relative_error for c in self.checks[name])
+
+    @property
+    def ok(self) -> bool:
+        """Whether every relative error is within the tolerance."""
+        return all(self.max_error(name) <= self.tolerance for name in self.checks)
+
+    def __str__(self) -> str:
+        width = max([len("input")] + [len(n) for n in self.checks])
+        lines = [f"{'input':<{width}}  {'autograd':>13}  {'finite diff.':>13}  {'rel. error':>10}"]
+        for name, checks in self.checks.items():
+            for c in checks:
+                flag = "" if c.relative_error <= self.tolerance else "  <-- above tolerance"
+                lines.append(f"{name:<{width}}  {c.analytic:>13.6e}  {c.numeric:>13.6e}  {c.relative_error:>10.2e}{flag}")
+        return "\n".join(lines)
+
+
+def gradcheck(
+    loss: Callable[..., torch.Tensor],
+    inputs: Mapping[str, torch.Tensor],
+    *,
+    directions: int = 1,
+    step: float = 1e-5,
+    scales: Mapping[str, float] | None = None,
+    tolerance: float = 1e-4,
+    seed: int = 0,
+) -> GradientReport:
+    """Compare a scalar loss's gradient with central finite differences, input by input.
+
+    Args:
+        loss: Called as ``loss(**inputs)``; returns a scalar tensor.
+        inputs: Named float64 tensors (the point of the check; not modified).
+        directions: Random directions per input.
+        step: Difference step ``h``, relative to the direction's scale.
+        scales: Per-input scale of the directions (default: mean absolute value of the input,
+            at least 1e-3): e.g. 0.01 for positions in metres, to perturb them on the scale of
+            the deformation rather than of their coordinates.
+        tolerance: Relative error the report's ``ok`` accepts.
+        seed: Seeds the directions (each input's also depends on its name).
+
+    Returns:
+        The report (``print`` it for a table).
+
+    Raises:
+        TypeError: An input that is not a float64 tensor, or a loss that is not a scalar tensor.
+        ValueError: No inputs, a non-finite input, or non-positive ``step``/``directions``.
+    """
+    if not inputs:
+        raise ValueError("gradcheck needs at least one input")
+    if not (step > 0) or not isinstance(directions, int) or directions < 1:
+        raise ValueError(f"step must be > 0 and directions a positive int, got step={step}, directions={directions}")
+    for name, value in inputs.items():
+        if not isinstance(value, torch.Tensor) or value.dtype != torch.float64:
+            found = getattr(value, "dtype", type(value).__name__)
+            raise TypeError(f"gradcheck input {name!r} must be a float64 tensor (finite differences need it), got {found}")
+        if not bool(torch.isfinite(value).all()):
+            raise ValueError(f"gradcheck input {name!r} contains NaN or inf")
+    base = {name: value.detach() for name, value in inputs.items()}
+    checks: dict[str, list[DirectionCheck]] = {}
+    for name, value in base.items():
+        leaf = value.clone().requires_grad_(True)
+        total = _scalar(loss(**{**base, name: leaf}), name)
+        (grad,) = torch.autograd.grad(total, leaf, allow_unused=True)
+        grad = torch.zeros_like(value) if grad is None else grad
+        generator = torch.Generator().manual_seed(seed + zlib.crc32(name.encode()))
+        scale = (scales or {}).get(name)
+        if scale is None:
+            scale = max(float(value.abs().mean()) if value.numel() else 1.0, 1e-3)
+        results = []
+        for _ in range(directions):
+            direction = scale * torch.randn(value.shape, generator=generator, dtype=torch.float64).to(value.device)
+            with torch.no_grad():
+                plus = _scalar(loss(**{**base, name: value + step * direction}), name)
+                minus = _scalar(loss(**{**base, name: value - step * direction}), name)
+            numeric = float((plus - minus) / (2 * step))
+            analytic = float((grad * direction).sum())
+            size = max(abs(analytic), abs(numeric))
+            error = abs(analytic - numeric) / size if size > 0 else 0.0
+            results.append(DirectionCheck(analytic=analytic, numeric=numeric, relative_error=error))
+        checks[name] = results
+    return GradientReport(checks=checks, tolerance=tolerance)
+
+
+def _scalar(value: torch.Tensor, name: str) -> torch.Tensor:
+    if not isinstance(value, torch.Tensor) or value.numel() != 1:
+        raise TypeError(f"gradcheck: the loss must return a scalar tensor (checking {name!r}), got {type(value).__name__}")
+    return value.reshape(())
