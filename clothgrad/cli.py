@@ -16,7 +16,6 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from clothgrad import Scene, SimulationError, Simulator, load_scene, scene_names
@@ -122,7 +121,8 @@ def _run_simulate(args: argparse.Namespace) -> int:
     wall_time_s = time.perf_counter() - start
 
     faces = sim.faces
-    obstacles = _static_obstacles(scene)
+    # all obstacles as one mesh, posed at every saved step (scripted motion)
+    obstacles = [(sim.obstacle_trajectory(steps), sim.obstacle_faces)] if sim.num_obstacle_vertices else []
     mesh = sim.model.mesh if args.format == "obj" else None
     write_frames(out / "frames", positions, faces, fmt=args.format, mesh=mesh)
     render_strip(
@@ -172,17 +172,6 @@ def _simulate(sim: Simulator, steps: int) -> torch.Tensor:
             state = sim.step(state)
             positions.append(state.x)
     return torch.stack(positions)
-
-
-def _static_obstacles(scene: Scene) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Each obstacle's rest mesh as ``(vertices [Vo, 3] m, faces [Fo, 3])``, posed at t = 0."""
-    obstacles = []
-    for obstacle in scene.obstacles:
-        vertices = obstacle.mesh.vertices
-        if obstacle.motion is not None:
-            vertices = obstacle.motion.transform_at(0.0).apply(vertices)
-        obstacles.append((vertices, obstacle.mesh.faces))
-    return obstacles
 
 
 def _summary(

@@ -4,9 +4,10 @@ the dense KKT baseline.
 For each resolution the built-in ``pyramid`` scene (the original work's crumpled cloth in an
 upside-down pyramid) takes ``steps`` steps from its crumpled state; the loss ``mean |x|`` of the
 last positions is backpropagated once. Every zone QP's backward call is recorded (solution,
-problem data, incoming gradient) and then timed in both modes on exactly that data: ``kkt`` solves
-the full (n + m) × (n + m) system of the paper's eq. 13 with LAPACK's LU, ``qr`` the paper's thin
-QR of the kept constraints. Matrix sizes are n + m (kkt) and the number of kept independent
+problem data, incoming gradient) and then timed in both modes on exactly that data, both calling
+LAPACK directly with no input checks: ``kkt`` solves the full (n + m) × (n + m) system of the
+paper's eq. 13 with LU (``gesv``), ``qr`` does the paper's pivoted QR (``geqp3``) of the kept
+constraints. Matrix sizes are n + m (kkt) and the number of kept independent
 constraints (qr). The whole backward is also run once per mode, and the two gradients of the loss
 with respect to the start positions are compared.
 """
@@ -26,7 +27,7 @@ import torch
 
 from clothgrad import Simulator, State, load_scene
 from clothgrad.benchmarks.environment import format_columns, library_versions, machine_info, write_json
-from clothgrad.response.qp import RecordedBackward, qp_backward_kkt, qp_backward_qr, record_backwards
+from clothgrad.response.qp import ADJOINTS, RecordedBackward, record_backwards
 
 PAPER_TABLE_1 = {
     16: {"kkt_size": "599 ± 76", "kkt_runtime": "0.33 ± 0.13", "qr_size": "66 ± 26", "qr_runtime": "0.013 ± 0.0019", "speedup_size": 8.9, "speedup_runtime": 25},
@@ -151,8 +152,8 @@ def _run_resolution(resolution: int, steps: int, repeats: int, repulsion: bool) 
             recorded, impacts = calls, sum(sim.stats()["impacts"])
     kkt_sizes, qr_sizes, kkt_times, qr_times = [], [], [], []
     for call in recorded:
-        kkt, kkt_time = _timed(qp_backward_kkt, call, repeats)
-        qr, qr_time = _timed(qp_backward_qr, call, repeats)
+        kkt, kkt_time = _timed(ADJOINTS["kkt"], call, repeats)
+        qr, qr_time = _timed(ADJOINTS["qr"], call, repeats)
         kkt_sizes.append(kkt.system_size)
         qr_sizes.append(qr.system_size)
         kkt_times.append(kkt_time)

@@ -33,6 +33,7 @@ from typing import Literal
 
 import numpy as np
 import scipy.linalg as sla
+from scipy.linalg import lapack as _lapack
 import torch
 from torch.autograd.function import once_differentiable
 
@@ -464,6 +465,21 @@ def qp_backward_qr(
         The gradients; ``system_size`` is k, the number of kept independent constraints.
     """
     x_tilde, w_diag, G, h, grad_z = _as_backward_inputs(sol, x_tilde, w_diag, G, h, grad_z)
+    return qr_adjoint(sol, x_tilde, w_diag, G, h, grad_z, active_tol=active_tol, rank_tol=rank_tol)
+
+
+def qr_adjoint(
+    sol: QPSolution,
+    x_tilde: np.ndarray,
+    w_diag: np.ndarray,
+    G: np.ndarray,
+    h: np.ndarray,
+    grad_z: np.ndarray,
+    *,
+    active_tol: float = 1e-12,
+    rank_tol: float = 1e-10,
+) -> QPGradient:
+    """``qp_backward_qr`` without the input checks (float64 arrays of a solved problem)."""
     m = G.shape[0]
     inv_sqrt_w = 1.0 / np.sqrt(w_diag)
     q = grad_z * inv_sqrt_w
@@ -479,20 +495,24 @@ def qp_backward_qr(
     # Unit columns make the pivoting and rank_tol scale-free; a row of (G, h) scaled by d has its
     # λ and μ divided by d, undone below.
     B = G[kept].T * inv_sqrt_w[:, None]
-    scale = np.linalg.norm(B, axis=0)
-    B = B / scale
+    scale = np.sqrt(np.einsum("ij,ij->j", B, B))
+    B /= scale
     lam_scaled = lam[kept] * scale
-    # only the coordinates the kept constraints touch enter the QR (Q is zero on the others),
-    # which stays in LAPACK's Householder form: Q is applied, never formed
-    rows = np.flatnonzero((B != 0).any(1))
-    (reflectors, tau), R, pivots = sla.qr(B[rows], mode="raw", pivoting=True, check_finite=False)
+    # only the coordinates the kept constraints touch enter the QR (Q is zero on the others);
+    # LAPACK's pivoted Householder QR, Q applied in factored form, never formed
+    rows = np.flatnonzero(B.any(1))
+    k = kept.size
+    reflectors, pivots, tau, _, info = _lapack.dgeqp3(B[rows], lwork=2 * k + (k + 1) * 64, overwrite_a=1)
+    _check_lapack("dgeqp3", info)
+    pivots = pivots - 1
+    R = np.triu(reflectors[: min(rows.size, k)])
     diag = np.abs(np.diag(R))
     rank = int(np.count_nonzero(diag > rank_tol * diag[0]))
     R1, R2 = R[:rank, :rank], R[:rank, rank:]
     independent = pivots[:rank]
-    lam_transferred = lam_scaled[independent] + sla.solve_triangular(R1, R2 @ lam_scaled[pivots[rank:]], check_finite=False)
     rotated = _apply_q(reflectors, tau, q[rows], transpose=True)  # Qᵀ q
-    mu = sla.solve_triangular(R1, rotated[:rank], check_finite=False)
+    solved = _solve_upper(R1, np.column_stack([rotated[:rank], R2 @ lam_scaled[pivots[rank:]]]))
+    mu, lam_transferred = solved[:, 0], lam_scaled[independent] + solved[:, 1]
     rotated[rank:] = 0.0
     projected = q.copy()
     projected[rows] -= _apply_q(reflectors, tau, rotated, transpose=False)  # Q1 Q1ᵀ q
@@ -532,6 +552,13 @@ def qp_backward_kkt(sol: QPSolution, x_tilde, w_diag, G, h, grad_z) -> QPGradien
         working precision.
     """
     x_tilde, w_diag, G, h, grad_z = _as_backward_inputs(sol, x_tilde, w_diag, G, h, grad_z)
+    return kkt_adjoint(sol, x_tilde, w_diag, G, h, grad_z)
+
+
+def kkt_adjoint(
+    sol: QPSolution, x_tilde: np.ndarray, w_diag: np.ndarray, G: np.ndarray, h: np.ndarray, grad_z: np.ndarray
+) -> QPGradient:
+    """``qp_backward_kkt`` without the input checks (float64 arrays of a solved problem)."""
     n, m = x_tilde.shape[0], G.shape[0]
     lam, z = sol.lam, sol.z
     K = np.zeros((n + m, n + m))
@@ -540,12 +567,15 @@ def qp_backward_kkt(sol: QPSolution, x_tilde, w_diag, G, h, grad_z) -> QPGradien
     K[n:, :n] = G
     K[np.arange(n, n + m), np.arange(n, n + m)] = G @ z + h
     rhs = np.concatenate([grad_z, np.zeros(m)])
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", sla.LinAlgWarning)
-        try:
-            adjoint = sla.solve(K, rhs, check_finite=False)
-        except (sla.LinAlgError, sla.LinAlgWarning):
-            adjoint = sla.lstsq(K, rhs, lapack_driver="gelsy", check_finite=False)[0]
+    # LAPACK's LU (gesv); its reciprocal condition number (gecon) decides "singular to working
+    # precision", as scipy.linalg.solve does
+    norm = np.abs(K).sum(0).max()
+    lu, _, solution, info = _lapack.dgesv(K, rhs[:, None])
+    rcond = _lapack.dgecon(lu, norm, norm="1")[0] if info == 0 else 0.0
+    if rcond > np.finfo(np.float64).eps:
+        adjoint = solution[:, 0]
+    else:
+        adjoint = sla.lstsq(K, rhs, lapack_driver="gelsy", check_finite=False)[0]
     d_z, mu = adjoint[:n], lam * adjoint[n:]
     return QPGradient(
         x_tilde=w_diag * d_z,
@@ -557,16 +587,30 @@ def qp_backward_kkt(sol: QPSolution, x_tilde, w_diag, G, h, grad_z) -> QPGradien
 
 
 def _apply_q(reflectors: np.ndarray, tau: np.ndarray, vector: np.ndarray, *, transpose: bool) -> np.ndarray:
-    """``Q v`` or ``Qᵀ v`` for the Q of a raw (Householder) QR factorization (LAPACK ``ormqr``)."""
-    result, _, info = sla.lapack.dormqr(
+    """``Q v`` or ``Qᵀ v`` for the Q of a Householder QR factorization (LAPACK ``ormqr``)."""
+    result, _, info = _lapack.dormqr(
         "L", "T" if transpose else "N", reflectors[:, : tau.size], tau, vector[:, None], max(64, tau.size), overwrite_c=0
     )
-    if info != 0:
-        raise RuntimeError(f"LAPACK dormqr failed with info={info}")
+    _check_lapack("dormqr", info)
     return result[:, 0]
 
 
-_BACKWARDS = {"qr": qp_backward_qr, "kkt": qp_backward_kkt}
+def _solve_upper(R: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """``R⁻¹ rhs`` for an upper-triangular, non-singular R (LAPACK ``trtrs``)."""
+    if R.shape[0] == 0:
+        return rhs
+    solution, info = _lapack.dtrtrs(R, rhs)
+    _check_lapack("dtrtrs", info)
+    return solution
+
+
+def _check_lapack(routine: str, info: int) -> None:
+    if info != 0:
+        raise RuntimeError(f"LAPACK {routine} failed with info={info}")
+
+
+ADJOINTS = {"qr": qr_adjoint, "kkt": kkt_adjoint}
+"""The two backward modes without input checks, by name (what ``ZoneQP`` and the ablation run)."""
 
 
 @dataclass(frozen=True)
@@ -610,8 +654,8 @@ class ZoneQP(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x_tilde, G, h, w_diag, mode, tol):  # type: ignore[override]
-        if mode not in _BACKWARDS:
-            raise ValueError(f"mode must be one of {sorted(_BACKWARDS)}, got {mode!r}")
+        if mode not in ADJOINTS:
+            raise ValueError(f"mode must be one of {sorted(ADJOINTS)}, got {mode!r}")
         for name, value in (("x_tilde", x_tilde), ("G", G), ("h", h)):
             if not isinstance(value, torch.Tensor) or value.dtype != torch.float64:
                 found = getattr(value, "dtype", type(value))
@@ -634,7 +678,7 @@ class ZoneQP(torch.autograd.Function):
         grad = grad_z.detach().cpu().numpy()
         for recorded in _recordings:
             recorded.append(RecordedBackward(sol=ctx.sol, problem=ctx.problem, grad_z=grad))
-        grads = _BACKWARDS[ctx.mode](ctx.sol, *ctx.problem, grad)
+        grads = ADJOINTS[ctx.mode](ctx.sol, *ctx.problem, grad)
         like = dict(dtype=grad_z.dtype, device=grad_z.device)
         return (
             torch.as_tensor(grads.x_tilde, **like),
