@@ -22,10 +22,29 @@ the closed primitives there is at most ``δ + tol``, ``tol`` a relative rounding
 earliest accepted candidate is the impact time. A feature whose polynomial is certified
 positive on ``[0, 1]`` (all Bernstein coefficients above a rounding margin) is skipped; with
 ``δ = 0`` a sign-definite coplanarity cubic proves a miss at once.
+
+The prefilter ``may_hit`` is a cheap conservative test run before the full CCD (by the detector,
+inside its broad-phase traversal): it returns False only when a lower bound of ``D(t)`` over the
+whole step exceeds ``δ + PREFILTER_RTOL · A``, far above the CCD's own acceptance tolerance. Two
+bounds, each valid over the rest of the step from a time ``t``:
+
+- a fixed separating axis ``m`` (unit; first the six coordinate directions from ``t = 0``, then
+  the separation direction at ``t``):
+  ``D(t') >= G(t') = min_A m · x(t') − max_B m · x(t')``, a concave function of ``t'`` (the
+  projections are linear in ``t'``): it stays above the limit on ``[t, 1]`` if it is above it at
+  both ends, and otherwise lies above its chord;
+- relative motion: ``D`` changes at most at rate ``b = max_A |d_i − d_r| + max_B |d_j − d_r|``
+  (``d`` the displacements, ``r`` any of the four vertices; the weights of each side sum to
+  one), so ``D(t') >= G(t) − (t' − t) b``.
+
+Advancing ``t`` to the first time either bound could reach the limit (conservative
+advancement), a query is rejected once ``[0, 1]`` is covered. Both bounds hold for the exact
+distance whatever the axis (a rounding-noise axis only weakens them), so no pair that comes
+within ``δ`` is ever rejected.
 """
 
 from functools import lru_cache
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 import warp as wp
@@ -44,6 +63,10 @@ MARGIN_RTOL = 1e-9
 """A feature polynomial of length-degree ``k`` is skipped only if its Bernstein coefficients all
 exceed ``MARGIN_RTOL · L^k``, with ``L`` bounding its inputs: far above the coefficients'
 rounding errors (``~1e-15 · L^k``), so no root is ever skipped."""
+PREFILTER_RTOL = 1e-9
+"""The prefilter rejects a query only if a lower bound of its distance over the step exceeds
+``δ + PREFILTER_RTOL · A``: the bound's rounding errors (``~1e-15 · A``) and the CCD's acceptance
+tolerance (``DISTANCE_RTOL · A``) are both far below that margin."""
 SEPARATION_RTOL = 1e-9
 """The contact normal is the separation direction when the separation exceeds
 ``SEPARATION_RTOL · A`` (otherwise that direction is rounding noise)."""
@@ -52,18 +75,34 @@ _TRIPLE = 0  # u · (v × w): the face and the point, or the two lines
 _POINT_LINE = 1  # point u relative to a line of direction v
 _POINT_POINT = 2  # point u relative to a point
 _CANDIDATE_CAPACITY = 21  # 6 + 5 + ... + 1 roots over the derivative levels of a sextic
+_ADVANCE_STEPS = 16  # prefilter steps before giving up (the CCD then decides)
 _ROOT_ITERATIONS = 100  # Newton converges in a few; pure bisection needs ~60 to reach 1e-18
 
 
-@lru_cache(maxsize=None)
-def ccd_kernels(dtype: torch.dtype) -> tuple[Any, Any]:
-    """The CCD kernel and the proximity kernel for one torch floating dtype.
+class CCDKernels(NamedTuple):
+    """The Warp kernels (and the prefilter function) of one floating dtype.
 
-    Returns:
-        ``(ccd, proximity)`` Warp kernels. ``ccd(x0, x1, kind, thickness, hit, toi, weights,
-        normal)`` finds the first impact of each query; ``proximity(x0, x1, toi, kind,
-        weights, normal)`` evaluates the closest points at given times.
+    Attributes:
+        ccd: ``ccd(x0, x1, kind, thickness, hit, toi, weights, normal)`` finds the first impact
+            of each query.
+        proximity: ``proximity(x0, x1, toi, kind, weights, normal)`` evaluates the closest
+            points at given times.
+        prefilter: ``prefilter(x0, x1, kind, thickness, keep)`` writes ``may_hit`` of each
+            query (1 or 0).
+        may_hit: The ``wp.func`` ``may_hit(kind, x0, x1, thickness) -> bool`` (``x0``, ``x1``
+            4×3 matrices of rows), False only for queries proven never to come within the
+            thickness; for use inside other kernels.
     """
+
+    ccd: Any
+    proximity: Any
+    prefilter: Any
+    may_hit: Any
+
+
+@lru_cache(maxsize=None)
+def ccd_kernels(dtype: torch.dtype) -> CCDKernels:
+    """The CCD, proximity and prefilter kernels for one torch floating dtype."""
     T = warp_types(dtype)
     scalar, vec3, vec4 = T.scalar, T.vec3, T.vec4
     mat43 = wp.types.matrix((4, 3), scalar)
@@ -72,6 +111,7 @@ def ccd_kernels(dtype: torch.dtype) -> tuple[Any, Any]:
     distance_rtol = wp.constant(scalar(DISTANCE_RTOL))
     margin_rtol = wp.constant(scalar(MARGIN_RTOL))
     separation_rtol = wp.constant(scalar(SEPARATION_RTOL))
+    prefilter_rtol = wp.constant(scalar(PREFILTER_RTOL))
     margin_absolute_share = wp.constant(scalar(1e-3))
     sliver_rtol = wp.constant(scalar(1e-9))
     time_tolerance = wp.constant(scalar(1e-18))
@@ -481,15 +521,21 @@ def ccd_kernels(dtype: torch.dtype) -> tuple[Any, Any]:
         return best
 
     @wp.func
-    def query_scales(x0: mat43, x1: mat43):
-        """Largest absolute coordinate A, and the largest offset from the first row."""
+    def coordinate_scale_of(x0: mat43, x1: mat43):
+        """Largest absolute coordinate A of a query."""
         coordinate_scale = scalar(0.0)
-        edge_scale = scalar(0.0)
         for k in range(4):
             for i in range(3):
                 coordinate_scale = wp.max(coordinate_scale, wp.max(wp.abs(x0[k, i]), wp.abs(x1[k, i])))
+        return coordinate_scale
+
+    @wp.func
+    def query_scales(x0: mat43, x1: mat43):
+        """Largest absolute coordinate A, and the largest offset from the first row."""
+        edge_scale = scalar(0.0)
+        for k in range(4):
             edge_scale = wp.max(edge_scale, wp.max(wp.length(x0[k] - x0[0]), wp.length(x1[k] - x1[0])))
-        return coordinate_scale, edge_scale
+        return coordinate_scale_of(x0, x1), edge_scale
 
     @wp.func
     def load(x: wp.array2d(dtype=vec3), i: int):
@@ -562,4 +608,109 @@ def ccd_kernels(dtype: torch.dtype) -> tuple[Any, Any]:
         weights[i] = w
         normal[i] = contact_normal(kind, x, x0, x1, w, coordinate_scale, edge_scale)
 
-    return ccd, proximity
+    # ---- prefilter ----------------------------------------------------------------------
+
+    @wp.func
+    def axis_gap(kind: int, x: mat43, m: vec3):
+        """min over A of m · x − max over B of m · x (A: the point / edge A, B: the rest)."""
+        low = wp.dot(m, x[0])
+        high = wp.dot(m, x[3])
+        if kind == VERTEX_FACE:
+            high = wp.max(high, wp.max(wp.dot(m, x[1]), wp.dot(m, x[2])))
+        else:
+            low = wp.min(low, wp.dot(m, x[1]))
+            high = wp.max(high, wp.dot(m, x[2]))
+        return low - high
+
+    @wp.func
+    def separation_axis(kind: int, x: mat43):
+        """(distance, unit separation direction from B to A; zero if they touch) at x."""
+        d, w = proximity_at(kind, x)
+        separation = vec3()
+        for k in range(4):
+            separation = separation + w[k] * x[k]
+        length = wp.length(separation)
+        m = vec3()
+        if length > scalar(0.0):
+            m = separation / length
+        return d, m
+
+    @wp.func
+    def motion_bound(kind: int, x0: mat43, x1: mat43):
+        """b = min over r of (max_A |d_i − d_r| + max_B |d_j − d_r|), d = x1 − x0 [m]."""
+        b = scalar(-1.0)
+        for r in range(4):
+            reference = x1[r] - x0[r]
+            a_side = wp.length(x1[0] - x0[0] - reference)
+            b_side = wp.length(x1[3] - x0[3] - reference)
+            if kind == VERTEX_FACE:
+                b_side = wp.max(b_side, wp.max(wp.length(x1[1] - x0[1] - reference), wp.length(x1[2] - x0[2] - reference)))
+            else:
+                a_side = wp.max(a_side, wp.length(x1[1] - x0[1] - reference))
+                b_side = wp.max(b_side, wp.length(x1[2] - x0[2] - reference))
+            if b < scalar(0.0) or a_side + b_side < b:
+                b = a_side + b_side
+        return b
+
+    @wp.func
+    def apart_along_coordinates(kind: int, x0: mat43, x1: mat43, limit: scalar):
+        """True if along one coordinate axis (either sign) the gap exceeds limit at both ends."""
+        apart = bool(False)
+        for axis in range(6):
+            m = vec3()
+            m[axis % 3] = wp.where(axis < 3, scalar(1.0), scalar(-1.0))
+            if wp.min(axis_gap(kind, x0, m), axis_gap(kind, x1, m)) > limit:
+                apart = True
+        return apart
+
+    @wp.func
+    def advancement_may_hit(kind: int, x0: mat43, x1: mat43, limit: scalar):
+        """Conservative advancement from t = 0; False once D > limit is proven on [0, 1].
+
+        At time t, with the separation axis m there and the axis gap G(t) = G (a lower bound
+        of D(t)), D stays above the limit on the rest of the step if the gap along m does at
+        t = 1 (concavity), and otherwise at least until the earlier of the gap's chord and of
+        G − (t' − t) b reaching the limit."""
+        b = scalar(-1.0)
+        t = scalar(0.0)
+        result = bool(True)
+        for iteration in range(_ADVANCE_STEPS):
+            x = positions_at(x0, x1, t)
+            d, m = separation_axis(kind, x)
+            if d <= limit:
+                break
+            here = axis_gap(kind, x, m)
+            there = axis_gap(kind, x1, m)
+            if here <= limit:
+                break  # no usable axis (touching within rounding): let the CCD decide
+            if there > limit:
+                result = False
+                break
+            if b < scalar(0.0):
+                b = motion_bound(kind, x0, x1)
+            if b * (scalar(1.0) - t) < here - limit:
+                result = False
+                break
+            chord = (here - limit) / (here - there) * (scalar(1.0) - t)
+            t = t + wp.max(chord, (here - limit) / b)
+        return result
+
+    @wp.func
+    def may_hit(kind: int, x0: mat43, x1: mat43, delta: scalar):
+        """False only if the primitives provably stay farther than δ apart over the step."""
+        limit = delta + prefilter_rtol * coordinate_scale_of(x0, x1)
+        result = bool(False)
+        # most pairs are apart along a coordinate axis at both ends: the cheapest test first
+        if not apart_along_coordinates(kind, x0, x1, limit):
+            result = advancement_may_hit(kind, x0, x1, limit)
+        return result
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def prefilter(
+        x0_in: wp.array2d(dtype=vec3), x1_in: wp.array2d(dtype=vec3), kind: int, delta: scalar,
+        keep: wp.array(dtype=wp.int32),
+    ):
+        i = wp.tid()
+        keep[i] = wp.where(may_hit(kind, load(x0_in, i), load(x1_in, i), delta), 1, 0)
+
+    return CCDKernels(ccd=ccd, proximity=proximity, prefilter=prefilter, may_hit=may_hit)

@@ -23,6 +23,9 @@ the largest absolute coordinate of the query). No contact is missed on the exact
 queries of Wang et al. 2021; a near miss closer than the rounding tolerance is reported as a hit
 (a conservative false positive).
 
+``ccd_may_hit`` is the cheap conservative prefilter the detector runs first: it rejects only
+queries whose distance provably stays above ``thickness + 1e-9 · A`` over the whole step.
+
 Results are not differentiable; ``impact_time_gradient`` gives ``∂t/∂(x0, x1)``.
 """
 
@@ -110,7 +113,7 @@ def _detect(x0: torch.Tensor, x1: torch.Tensor, kind: QueryKind, thickness: floa
     weights = torch.empty(count, 4, dtype=torch.float64, device=device)
     normal = torch.empty(count, 3, dtype=torch.float64, device=device)
     if count > 0:
-        kernel, _ = ccd_kernels(torch.float64)
+        kernel = ccd_kernels(torch.float64).ccd
         wp.launch(
             kernel,
             dim=count,
@@ -200,6 +203,50 @@ def ccd_edge_edge(
     return result.hit, result.t
 
 
+def ccd_may_hit(x0: torch.Tensor, x1: torch.Tensor, kind: QueryKind, *, thickness: float = 0.0) -> torch.Tensor:
+    """Conservative prefilter of CCD queries: False only where no impact is possible.
+
+    A query is rejected when lower bounds of the distance of its closed primitives cover the
+    whole step above ``thickness + 1e-9 · A`` (``A`` the largest absolute coordinate of the
+    query): gaps along fixed separating axes (the coordinate directions, the separation
+    direction at a time) and the largest relative displacement, by conservative advancement
+    (see ``_ccd_kernels.py``). Rejected queries never come within ``thickness``; kept ones may
+    or may not (the full CCD decides). About 0.2 µs per query on one CPU core, against
+    5–20 µs for the full CCD.
+
+    Args:
+        x0: Rows at the start of the step [m], float64 [N, 4, 3] (as for the CCD functions).
+        x1: Rows at the end of the step [m], float64 [N, 4, 3].
+        kind: ``"vf"`` (rows ``p, a, b, c``) or ``"ee"`` (rows ``a0, a1, b0, b1``).
+        thickness: Impact distance ``δ >= 0`` [m].
+
+    Returns:
+        Whether each query may hit, bool [N].
+
+    Raises:
+        TypeError, ValueError: Invalid positions, kind or thickness.
+    """
+    code = _check_kind(kind)
+    _check_queries(x0, x1)
+    delta = _check_thickness(thickness)
+    keep = torch.zeros(x0.shape[0], dtype=torch.int32, device=x0.device)
+    if x0.shape[0] > 0:
+        vec3 = _warp.warp_types(torch.float64).vec3
+        wp.launch(
+            ccd_kernels(torch.float64).prefilter,
+            dim=x0.shape[0],
+            inputs=[
+                wp.from_torch(x0.detach().contiguous(), dtype=vec3),
+                wp.from_torch(x1.detach().contiguous(), dtype=vec3),
+                code,
+                delta,
+            ],
+            outputs=[wp.from_torch(keep)],
+            device=wp.device_from_torch(x0.device),
+        )
+    return keep.bool()
+
+
 def impact_time_gradient(
     x0: torch.Tensor, x1: torch.Tensor, t: torch.Tensor, kind: QueryKind, *, thickness: float = 0.0
 ) -> torch.Tensor:
@@ -270,7 +317,7 @@ def _proximity(x0: torch.Tensor, x1: torch.Tensor, t: torch.Tensor, code: int) -
     weights = torch.empty(count, 4, dtype=torch.float64, device=device)
     normal = torch.empty(count, 3, dtype=torch.float64, device=device)
     if count > 0:
-        _, kernel = ccd_kernels(torch.float64)
+        kernel = ccd_kernels(torch.float64).proximity
         wp.launch(
             kernel,
             dim=count,

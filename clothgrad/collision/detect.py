@@ -1,7 +1,8 @@
 """Impacts between the start and the candidate end positions of a step (DESIGN §2.3).
 
-Broad phase (BVH over swept boxes) → narrow phase (continuous collision detection for each
-vertex–face and edge–edge candidate) → ``Impacts``: for each hit the four vertices (combined
+Broad phase (BVH over swept boxes, each pair found tested with the CCD's conservative
+prefilter in the same traversal) → narrow phase (continuous collision detection for each
+vertex–face and edge–edge pair that may hit) → ``Impacts``: for each hit the four vertices (combined
 cloth + obstacle numbering), the barycentric weights ``w`` with ``Σ w_k x_k`` the separation
 vector, the unit normal ``n`` at the time of impact, oriented toward the side the pair started on,
 and the time ``t`` in [0, 1].
@@ -82,14 +83,11 @@ class ImpactDetector:
                 motion, hence their result, is unchanged).
         """
         p = self.primitives
-        vertex_face, edge_edge = self.broad_phase.candidate_pairs(x0, x1, thickness)
+        # only pairs that pass the conservative CCD prefilter reach the full CCD
+        vertex_face, edge_edge = self.broad_phase.impact_candidates(x0, x1, thickness, moved=moved)
         faces, edges = p.faces.long(), p.edges.long()
         vf_vertices = torch.cat([vertex_face[:, :1], faces[vertex_face[:, 1]]], dim=1)
         ee_vertices = torch.cat([edges[edge_edge[:, 0]], edges[edge_edge[:, 1]]], dim=1)
-        if moved is not None:
-            keep_vf, keep_ee = moved[vf_vertices].any(1), moved[ee_vertices].any(1)
-            vertex_face, vf_vertices = vertex_face[keep_vf], vf_vertices[keep_vf]
-            edge_edge, ee_vertices = edge_edge[keep_ee], ee_vertices[keep_ee]
         parts = [
             self._narrow(vf_vertices, vertex_face, x0, x1, thickness, edge=False),
             self._narrow(ee_vertices, edge_edge, x0, x1, thickness, edge=True),
@@ -107,13 +105,14 @@ class ImpactDetector:
             ``(vertices [P, 4], edge_edge bool [P], pair [P, 2])`` as in ``Impacts``.
         """
         p = self.primitives
-        vertex_face, edge_pairs = self.broad_phase.candidate_pairs(x, x, thickness)
+        # the prefilter only drops pairs provably farther apart; the distances below decide
+        vertex_face, edge_pairs = self.broad_phase.close_candidates(x, thickness)
         faces, edges = p.faces.long(), p.edges.long()
         vf = torch.cat([vertex_face[:, :1], faces[vertex_face[:, 1]]], dim=1)
         ee = torch.cat([edges[edge_pairs[:, 0]], edges[edge_pairs[:, 1]]], dim=1)
         with torch.no_grad():
-            near_vf = point_triangle(x[vf]).distance < thickness if vf.shape[0] else torch.zeros(0, dtype=torch.bool)
-            near_ee = edge_edge(x[ee]).distance < thickness if ee.shape[0] else torch.zeros(0, dtype=torch.bool)
+            near_vf = point_triangle(x[vf]).distance < thickness if vf.shape[0] else torch.zeros(0, dtype=torch.bool, device=x.device)
+            near_ee = edge_edge(x[ee]).distance < thickness if ee.shape[0] else torch.zeros(0, dtype=torch.bool, device=x.device)
         vertices = torch.cat([vf[near_vf], ee[near_ee]])
         kind = torch.cat([torch.zeros(int(near_vf.sum()), dtype=torch.bool), torch.ones(int(near_ee.sum()), dtype=torch.bool)])
         pair = torch.cat([vertex_face[near_vf], edge_pairs[near_ee]])

@@ -1,13 +1,19 @@
-"""The BVH broad phase finds every pair whose swept boxes overlap (checked by brute force)."""
+"""The BVH broad phase finds every pair whose swept boxes overlap, and its impact candidates
+(moving-frame boxes plus the CCD prefilter) every pair the full CCD hits (checked by brute force)."""
 
 from __future__ import annotations
 
 import itertools
 
 import numpy as np
+import pytest
 import torch
 
 from clothgrad.collision.broadphase import BroadPhase, PrimitiveSet, swept_boxes
+from clothgrad.collision.ccd import ccd_edge_edge_detailed, ccd_vertex_face_detailed
+from clothgrad.collision.detect import ImpactDetector
+from clothgrad.collision.proximity import edge_edge as edge_edge_distance
+from clothgrad.collision.proximity import point_triangle
 from clothgrad.mesh import build_topology, grid_mesh
 
 F64 = torch.float64
@@ -95,3 +101,114 @@ def test_refit_tracks_moving_primitives():
     # lifted 5 m above the obstacle: no cloth–obstacle pair remains
     assert not any((i >= v) != bool(faces[f, 0] >= v) for i, f in moved.tolist())
     assert len(first) > 0
+
+
+def admissible_pairs(primitives: PrimitiveSet) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every vertex–face and edge–edge pair the broad phase may report (brute force), int64."""
+    faces, edges = primitives.faces.long(), primitives.edges.long()
+    v, ce = primitives.cloth_vertex_count, primitives.cloth_edge_count
+    vertex_count = int(faces.max()) + 1
+    vertex_face = [
+        (i, f) for i in range(vertex_count) for f in range(faces.shape[0])
+        if i not in faces[f].tolist() and not (i >= v and faces[f, 0] >= v)
+    ]
+    edge_edge = [
+        (a, b) for a in range(ce) for b in range(a + 1, edges.shape[0])
+        if not set(edges[a].tolist()) & set(edges[b].tolist())
+    ]
+    return torch.tensor(vertex_face), torch.tensor(edge_edge)
+
+
+def brute_force_hits(primitives: PrimitiveSet, x0, x1, thickness: float) -> tuple[set, set]:
+    """The (vertex, face) and (edge, edge) pairs whose full CCD reports a hit."""
+    vertex_face, edge_edge = admissible_pairs(primitives)
+    faces, edges = primitives.faces.long(), primitives.edges.long()
+    vf = torch.cat([vertex_face[:, :1], faces[vertex_face[:, 1]]], 1)
+    ee = torch.cat([edges[edge_edge[:, 0]], edges[edge_edge[:, 1]]], 1)
+    vf_hit = ccd_vertex_face_detailed(x0[vf], x1[vf], thickness=thickness).hit
+    ee_hit = ccd_edge_edge_detailed(x0[ee], x1[ee], thickness=thickness).hit
+    return {tuple(p) for p in vertex_face[vf_hit].tolist()}, {tuple(p) for p in edge_edge[ee_hit].tolist()}
+
+
+def sorted_unique(pairs: torch.Tensor) -> bool:
+    keys = (pairs[:, 0] * 100000 + pairs[:, 1]).tolist()
+    return keys == sorted(set(keys))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_impact_candidates_contain_every_ccd_hit(seed):
+    """The moving-frame boxes plus the prefilter keep every pair the full CCD hits (brute force
+    over all pairs), report each pair once, sorted, and drop most of the box candidates."""
+    primitives, x0, x1 = scene(seed)
+    x1 = x1 + torch.tensor([0.3, -0.2, -0.5], dtype=F64)  # a common drop: large boxes, same hits
+    x1[primitives.cloth_vertex_count:] = x0[primitives.cloth_vertex_count:]
+    thickness = 0.01
+    vertex_face, edge_edge = BroadPhase(primitives).impact_candidates(x0, x1, thickness)
+    vf_hits, ee_hits = brute_force_hits(primitives, x0, x1, thickness)
+    assert vf_hits and ee_hits
+    assert vf_hits <= {tuple(p) for p in vertex_face.tolist()}
+    assert ee_hits <= {tuple(p) for p in edge_edge.tolist()}
+    assert sorted_unique(vertex_face) and sorted_unique(edge_edge)
+    all_vf, all_ee = BroadPhase(primitives).candidate_pairs(x0, x1, thickness)
+    assert vertex_face.shape[0] + edge_edge.shape[0] < 0.5 * (all_vf.shape[0] + all_ee.shape[0])
+    admissible_vf, admissible_ee = (set(map(tuple, p.tolist())) for p in admissible_pairs(primitives))
+    assert {tuple(p) for p in vertex_face.tolist()} <= admissible_vf
+    assert {tuple(p) for p in edge_edge.tolist()} <= admissible_ee
+
+
+def test_impact_candidates_with_moved_mask_are_the_pairs_touching_it():
+    """With a moved mask (vertices, faces and edges queried from both sides) the result is
+    exactly the unmasked result restricted to pairs with a moved vertex, each pair once."""
+    primitives, x0, x1 = scene(3)
+    thickness = 0.02
+    broad = BroadPhase(primitives)
+    full_vf, full_ee = broad.impact_candidates(x0, x1, thickness)
+    faces, edges = primitives.faces.long(), primitives.edges.long()
+    moved = torch.zeros(x0.shape[0], dtype=torch.bool)
+    moved[torch.randperm(x0.shape[0], generator=torch.Generator().manual_seed(0))[:6]] = True
+    vertex_face, edge_edge = broad.impact_candidates(x0, x1, thickness, moved=moved)
+    touches_vf = moved[full_vf[:, 0]] | moved[faces[full_vf[:, 1]]].any(1)
+    touches_ee = moved[edges[full_ee[:, 0]]].any(1) | moved[edges[full_ee[:, 1]]].any(1)
+    assert touches_vf.any() and (~touches_vf).any() and touches_ee.any()
+    assert torch.equal(vertex_face, full_vf[touches_vf])
+    assert torch.equal(edge_edge, full_ee[touches_ee])
+
+
+def test_detector_finds_exactly_the_brute_force_impacts():
+    """ImpactDetector.find (broad phase, prefilter, CCD) reports exactly the pairs, times and
+    weights of the full CCD run on every admissible pair."""
+    primitives, x0, x1 = scene(4)
+    thickness = 0.01
+    impacts = ImpactDetector(primitives).find(x0, x1, thickness)
+    vertex_face, edge_edge = admissible_pairs(primitives)
+    faces, edges = primitives.faces.long(), primitives.edges.long()
+    expected = {}
+    for is_edge, pairs, vertices, ccd in (
+        (False, vertex_face, torch.cat([vertex_face[:, :1], faces[vertex_face[:, 1]]], 1), ccd_vertex_face_detailed),
+        (True, edge_edge, torch.cat([edges[edge_edge[:, 0]], edges[edge_edge[:, 1]]], 1), ccd_edge_edge_detailed),
+    ):
+        r = ccd(x0[vertices], x1[vertices], thickness=thickness)
+        for pair, t, w in zip(pairs[r.hit].tolist(), r.t[r.hit].tolist(), r.weights[r.hit].tolist()):
+            expected[(is_edge, *pair)] = (t, w)
+    found = {key: (t, w) for key, t, w in zip(impacts.keys(), impacts.time.tolist(), impacts.weights.tolist())}
+    assert expected and found == expected
+
+
+def test_close_candidates_keep_every_close_pair_in_candidate_order():
+    """close_candidates is the box candidates' subsequence (same order) that keeps every pair
+    closer than the thickness, so close_pairs is unchanged by the prefilter."""
+    primitives, x, _ = scene(5)
+    thickness = 0.03
+    broad = BroadPhase(primitives)
+    for close, every in zip(broad.close_candidates(x, thickness), broad.candidate_pairs(x, x, thickness)):
+        rows = {tuple(p): i for i, p in enumerate(every.tolist())}
+        positions = [rows[tuple(p)] for p in close.tolist()]
+        assert positions == sorted(positions) and len(close) < len(every)
+    faces, edges = primitives.faces.long(), primitives.edges.long()
+    vertex_face, edge_edge = broad.candidate_pairs(x, x, thickness)
+    near_vf = point_triangle(x[torch.cat([vertex_face[:, :1], faces[vertex_face[:, 1]]], 1)]).distance < thickness
+    near_ee = edge_edge_distance(x[torch.cat([edges[edge_edge[:, 0]], edges[edge_edge[:, 1]]], 1)]).distance < thickness
+    close_vf, close_ee = broad.close_candidates(x, thickness)
+    assert near_vf.any() and near_ee.any()
+    assert {tuple(p) for p in vertex_face[near_vf].tolist()} <= {tuple(p) for p in close_vf.tolist()}
+    assert {tuple(p) for p in edge_edge[near_ee].tolist()} <= {tuple(p) for p in close_ee.tolist()}

@@ -16,6 +16,7 @@ from clothgrad.collision import (
     ccd_vertex_face_detailed,
     impact_time_gradient,
 )
+from clothgrad.collision.ccd import ccd_may_hit
 
 F64 = torch.float64
 CCD_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "ccd" / "unit-tests"
@@ -403,6 +404,80 @@ def test_random_misses_agree_with_reference(kind):
     assert float((t[both] - t_ref[both]).abs().max()) < 1e-8
 
 
+# ---- conservative prefilter ---------------------------------------------------------------
+
+
+def degenerate_queries(count: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Nearby random motions made degenerate: coincident rows, a row on the segment of two others
+    (collinear triangle, point on an edge's line), no motion, a rigid translation, parallel edges,
+    in-plane motion, and exactly touching at the start."""
+    g = torch.Generator().manual_seed(seed)
+    x0 = torch.rand(count, 4, 3, generator=g, dtype=F64)
+    x1 = x0 + 0.3 * torch.randn(count, 4, 3, generator=g, dtype=F64)
+    s = torch.rand(count, 1, generator=g, dtype=F64)
+    case = torch.arange(count) % 8
+    for x in (x0, x1):
+        x[case == 0, 2] = x[case == 0, 1]
+        line = case == 1
+        x[line, 3] = (1 - s[line]) * x[line, 1] + s[line] * x[line, 2]
+        parallel = case == 4
+        x[parallel, 3] = x[parallel, 2] + s[parallel] * (x[parallel, 1] - x[parallel, 0])
+        flat = case == 5
+        x[flat, :, 2] = 0.5
+    x1[case == 2] = x0[case == 2]
+    x1[case == 3] = x0[case == 3] + 0.3 * torch.randn(int((case == 3).sum()), 1, 3, generator=g, dtype=F64)
+    touch = case == 6
+    x0[touch, 0] = (x0[touch, 1] + x0[touch, 2] + x0[touch, 3]) / 3
+    return x0, x1
+
+
+@pytest.mark.parametrize("kind", ["vf", "ee"])
+@pytest.mark.parametrize("thickness", [0.0, 1e-3, 0.05])
+def test_prefilter_keeps_every_hit_of_random_and_degenerate_queries(kind, thickness):
+    """The prefilter never rejects a query the full CCD reports as a hit (random, degenerate and
+    hand-made queries), and it does reject most far misses."""
+    x0, x1 = degenerate_queries(4000, seed=8)
+    hits0, hits1 = RANDOM_HITS[kind](200, seed=9)
+    x0, x1 = torch.cat([x0, hits0]), torch.cat([x1, hits1])
+    keep = ccd_may_hit(x0, x1, kind, thickness=thickness)
+    hit, _ = PLAIN[kind](x0, x1, thickness=thickness)
+    assert int(hit.sum()) > 300
+    assert torch.nonzero(hit & ~keep).flatten().tolist() == []
+    far = ~hit & (reference_first_time(x0, x1, kind, thickness + 0.02, samples=257).isnan())
+    assert int(far.sum()) > 100 and float(keep[far].float().mean()) < 0.1
+
+
+@pytest.mark.skipif(not BENCHMARK_FILES, reason=f"CCD benchmark queries not found under {CCD_DATA}")
+@pytest.mark.parametrize("path", BENCHMARK_FILES, ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_prefilter_keeps_every_benchmark_hit(path):
+    """On the exact benchmark queries the prefilter keeps every touching query and every CCD
+    hit, at thickness 0 and 1e-6."""
+    x0, x1, truth = load_queries(path)
+    kind = "vf" if path.parent.name == "vertex-face" else "ee"
+    for thickness in (0.0, 1e-6):
+        keep = ccd_may_hit(x0, x1, kind, thickness=thickness)
+        hit, _ = PLAIN[kind](x0, x1, thickness=thickness)
+        assert torch.nonzero((hit | truth) & ~keep).flatten().tolist() == []
+
+
+def test_prefilter_rejects_separated_motions():
+    """Primitives that stay apart are rejected: a point gliding above a triangle, both translating
+    together far apart, an edge passing over another; touching ones are kept."""
+    x0, x1 = queries(
+        vf_query([0.2, 0.2, 1.0], [0.8, 0.8, 0.5]),
+        vf_query([0.2, 0.2, 0.1], [5.2, 0.2, 0.1], TRIANGLE, [[5.0, 0.0, 0.0], [6.0, 0.0, 0.0], [5.0, 1.0, 0.0]]),
+        vf_query([0.2, 0.2, 1.0], [0.2, 0.2, -1.0]),
+    )
+    assert ccd_may_hit(x0, x1, "vf", thickness=0.01).tolist() == [False, False, True]
+    e0, e1 = queries(
+        ([[0.0, -1.0, 1.0], [0.0, 1.0, 1.0], [-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]],
+         [[3.0, -1.0, 1.0], [3.0, 1.0, 1.0], [-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]]),
+        ([[0.0, -1.0, 1.0], [0.0, 1.0, 1.0], [-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]],
+         [[0.0, -1.0, -1.0], [0.0, 1.0, -1.0], [-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]]),
+    )
+    assert ccd_may_hit(e0, e1, "ee", thickness=0.01).tolist() == [False, True]
+
+
 # ---- impact-time gradient -----------------------------------------------------------------
 
 
@@ -471,6 +546,10 @@ def test_bad_input_raises_clear_errors():
         ccd_vertex_face(x0, x1, thickness=float("inf"))
     with pytest.raises(TypeError, match="thickness"):
         ccd_vertex_face(x0, x1, thickness="0.1")
+    with pytest.raises(ValueError, match="kind"):
+        ccd_may_hit(x0, x1, "fv")
+    with pytest.raises(TypeError, match="float64"):
+        ccd_may_hit(x0.float(), x1.float(), "vf")
     _, t = ccd_vertex_face(x0, x1)
     with pytest.raises(ValueError, match="kind"):
         impact_time_gradient(x0, x1, t, "fv")
@@ -497,3 +576,5 @@ def test_cuda_matches_cpu(kind):
         gpu = DETAILED[kind](x0.cuda(), x1.cuda(), thickness=thickness)
         assert torch.equal(cpu.hit, gpu.hit.cpu())
         torch.testing.assert_close(gpu.t.cpu(), cpu.t, rtol=0, atol=1e-12, equal_nan=True)
+        keep = ccd_may_hit(x0.cuda(), x1.cuda(), kind, thickness=thickness).cpu()
+        assert torch.equal(keep, ccd_may_hit(x0, x1, kind, thickness=thickness))
