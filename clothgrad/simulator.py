@@ -351,8 +351,10 @@ class Simulator:
 
         Returns:
             Lists with one entry per step: ``impacts`` (impacts resolved), ``zones``,
-            ``zone_iterations``, ``qp_sizes`` (list of (n, m) per zone QP), ``rigid_zones``
-            (vertices frozen by the fallback), ``proximity_pairs`` (pairs within the repulsion
+            ``zone_iterations``, ``qp_sizes`` ((n, m) of each zone QP solved; a zone whose impacts
+            did not change since the previous pass keeps its solution), ``rigid_zones``
+            (vertices frozen at their start positions by the rigid fallback: zones whose QP is
+            too large or infeasible, or that did not settle), ``proximity_pairs`` (pairs within the repulsion
             thickness at the start of the step), and wall times [s]: ``physics_seconds`` (implicit step),
             ``detection_seconds`` (broad + narrow phase), ``qp_seconds`` (zone QPs).
         """

@@ -85,5 +85,5 @@ def test_experiment_ablation_quick_writes_table_json_and_plot(tmp_path: Path, ca
         assert case[mode]["runtime_mean"] > 0
     assert case["kkt"]["matrix_size_mean"] > case["qr"]["matrix_size_mean"]
     assert case["speedup_size"] > 1 and case["speedup_runtime"] > 0
-    assert case["gradient_difference"] < 1e-8
+    assert case["qp_gradient_difference"] < 1e-8 and case["gradient_difference"] < 1e-8
     assert path.with_suffix(".png").stat().st_size > 0

@@ -8,8 +8,10 @@ problem data, incoming gradient) and then timed in both modes on exactly that da
 LAPACK directly with no input checks: ``kkt`` solves the full (n + m) × (n + m) system of the
 paper's eq. 13 with LU (``gesv``), ``qr`` does the paper's pivoted QR (``geqp3``) of the kept
 constraints. Matrix sizes are n + m (kkt) and the number of kept independent
-constraints (qr). The whole backward is also run once per mode, and the two gradients of the loss
-with respect to the start positions are compared.
+constraints (qr). The two modes' results are compared on every QP, and the whole backward is run
+once per mode to compare the gradients of the loss with respect to the start positions (at 64²
+that gradient is ill-conditioned already without collisions, max/median entry ~1e7, so round-off
+differences of the QPs show up amplified there).
 """
 
 from __future__ import annotations
@@ -74,7 +76,8 @@ def run_ablation(
     Returns:
         ``{"cases": [{resolution, num_qps, kkt: {matrix_size_mean, matrix_size_std,
         runtime_mean, runtime_std}, qr: {...}, speedup_size, speedup_runtime,
-        gradient_difference, forward_s, backward_s, kkt_backward_s, impacts}, ...], "paper", "steps",
+        qp_gradient_difference, gradient_difference, gradient_max, gradient_median, forward_s,
+        backward_s, kkt_backward_s, impacts}, ...], "paper", "steps",
         "repeats", "machine", "versions", "command"}``; runtimes in seconds per QP backward.
     """
     if not isinstance(steps, int) or steps < 1:
@@ -125,7 +128,9 @@ def format_table(result: dict[str, Any]) -> str:
         lines.append(
             f"{case['resolution']}x{case['resolution']}: {case['impacts']} impacts; forward {case['forward_s']:.2f} s, "
             f"backward {case['backward_s']:.2f} s (qr) / {case['kkt_backward_s']:.2f} s (kkt); "
-            f"∂L/∂x0 of the two modes differs by {case['gradient_difference']:.1e} (relative to its largest entry)"
+            f"per QP the two modes' gradients differ by at most {case['qp_gradient_difference']:.1e} (relative); "
+            f"∂L/∂x0 by {case['gradient_difference']:.1e} of its largest entry ({case['gradient_max']:.2g}; "
+            f"median {case['gradient_median']:.2g})"
         )
     return "\n".join(lines)
 
@@ -150,7 +155,7 @@ def _run_resolution(resolution: int, steps: int, repeats: int, repulsion: bool) 
         gradients[mode] = x0.grad
         if mode == "qr":
             recorded, impacts = calls, sum(sim.stats()["impacts"])
-    kkt_sizes, qr_sizes, kkt_times, qr_times = [], [], [], []
+    kkt_sizes, qr_sizes, kkt_times, qr_times, qp_differences = [], [], [], [], []
     for call in recorded:
         kkt, kkt_time = _timed(ADJOINTS["kkt"], call, repeats)
         qr, qr_time = _timed(ADJOINTS["qr"], call, repeats)
@@ -158,6 +163,7 @@ def _run_resolution(resolution: int, steps: int, repeats: int, repulsion: bool) 
         qr_sizes.append(qr.system_size)
         kkt_times.append(kkt_time)
         qr_times.append(qr_time)
+        qp_differences.append(_relative_difference(qr, kkt))
     scale = float(gradients["qr"].abs().max())
     difference = float((gradients["qr"] - gradients["kkt"]).abs().max()) / scale if scale > 0 else 0.0
     forward, backward = timings["qr"]
@@ -169,7 +175,10 @@ def _run_resolution(resolution: int, steps: int, repeats: int, repulsion: bool) 
         "qr": _summary(qr_sizes, qr_times),
         "speedup_size": _ratio(np.mean(kkt_sizes) if kkt_sizes else 0.0, np.mean(qr_sizes) if qr_sizes else 0.0),
         "speedup_runtime": _ratio(np.mean(kkt_times) if kkt_times else 0.0, np.mean(qr_times) if qr_times else 0.0),
+        "qp_gradient_difference": max(qp_differences, default=0.0),
         "gradient_difference": difference,
+        "gradient_max": scale,
+        "gradient_median": float(gradients["qr"].abs().median()),
         "forward_s": forward,
         "backward_s": backward,
         "kkt_backward_s": timings["kkt"][1],
@@ -184,6 +193,17 @@ def _timed(backward, call: RecordedBackward, repeats: int):
         result = backward(call.sol, *call.problem, call.grad_z)
         best = min(best, time.perf_counter() - clock)
     return result, best
+
+
+def _relative_difference(a, b) -> float:
+    """Largest relative difference of two backward results' x̃, G, h and w gradients."""
+    worst = 0.0
+    for name in ("x_tilde", "G", "h", "w_diag"):
+        x, y = getattr(a, name), getattr(b, name)
+        scale = max(float(np.abs(x).max(initial=0.0)), float(np.abs(y).max(initial=0.0)))
+        if scale > 0:
+            worst = max(worst, float(np.abs(x - y).max()) / scale)
+    return worst
 
 
 def _summary(sizes: list[int], times: list[float]) -> dict[str, float]:

@@ -4,8 +4,9 @@ Loop: detect impacts between the start positions and the current end positions �
 impacts found so far into zones of cloth vertices that touch → for each zone solve
 ``min ½ (z − x̃)ᵀ W (z − x̃)  s.t.  G z + h <= 0`` (one row per impact:
 ``Σ_k w_k n·z_k >= δ``, obstacle vertices folded into ``h``) → detect again, until no new impact.
-A zone that does not settle within the iteration budget falls back to a rigid (here: frozen —
-the zone keeps its start-of-step positions, which were collision-free) zone; if impacts remain
+A zone whose QP cannot be solved (too large for the dense solvers, or infeasible) and a zone that
+does not settle within the iteration budget fall back to a rigid (here: frozen — the zone keeps
+its start-of-step positions, which were collision-free) zone; if impacts remain
 after that, ``CollisionResolutionError`` is raised with a dump of the state. Never a silently
 penetrating state.
 """
@@ -24,7 +25,7 @@ import torch
 
 from clothgrad.collision.detect import ImpactDetector, Impacts
 from clothgrad.response.constraints import ImpactGeometry, impact_geometry, zone_constraints
-from clothgrad.response.qp import zone_qp
+from clothgrad.response.qp import DENSE_ENTRY_LIMIT, QPError, zone_qp
 
 
 class CollisionResolutionError(RuntimeError):
@@ -122,6 +123,7 @@ def resolve_impacts(
     found: list[Impacts] = []
     geometry: list[ImpactGeometry] = []
     seen: set[tuple[bool, int, int]] = set()
+    solved: dict[bytes, torch.Tensor] = {}
     previous_end: torch.Tensor | None = None
     for iteration in range(settings.max_iterations + 1):
         clock = time.perf_counter()
@@ -146,13 +148,15 @@ def resolve_impacts(
         zones = _zones(impacts, vertex_count)
         stats.zones = len(zones)
         clock = time.perf_counter()
-        z = _solve_zones(x_tilde, zones, impacts, ImpactGeometry.concatenate(geometry), obstacle1, mass, settings, stats)
+        z = _solve_zones(
+            x0, x_tilde, zones, impacts, ImpactGeometry.concatenate(geometry), obstacle1, mass, settings, stats, solved
+        )
         stats.qp_seconds += time.perf_counter() - clock
     # rigid fallback: freeze (at their collision-free start positions) the zones still in contact
     zones = _zones(Impacts.concatenate(found + [new]), vertex_count)
     frozen = torch.as_tensor(_zone_vertices_touched(new, zones, vertex_count), device=z.device)
     z = torch.where(frozen[:, None], x0, z)
-    stats.rigid_zones = int(frozen.sum())
+    stats.rigid_zones += int(frozen.sum())
     remaining = detector.find(start, torch.cat([z, obstacle1]).detach(), settings.detection_thickness)
     unresolved = remaining.select(~_satisfied(remaining, z, obstacle1, settings.thickness))
     if unresolved.count:
@@ -219,24 +223,41 @@ def _zone_vertices_touched(impacts: Impacts, zones, vertex_count: int) -> np.nda
 
 
 def _solve_zones(
-    x_tilde: torch.Tensor, zones, impacts: Impacts, geometry: ImpactGeometry, obstacle1: torch.Tensor,
-    mass: torch.Tensor, settings: ResponseSettings, stats: ResponseStats,
+    x0: torch.Tensor, x_tilde: torch.Tensor, zones, impacts: Impacts, geometry: ImpactGeometry, obstacle1: torch.Tensor,
+    mass: torch.Tensor, settings: ResponseSettings, stats: ResponseStats, solved: dict[bytes, torch.Tensor],
 ) -> torch.Tensor:
-    """Each zone's QP from the target ``x_tilde`` with all of the zone's impacts so far."""
+    """Each zone's QP from the target ``x_tilde`` with all of the zone's impacts so far.
+
+    ``solved`` maps a zone's impact indices to its solution [n, 3] from an earlier pass: a zone
+    whose impacts did not change has the same QP, so it is not solved again. A zone whose QP
+    cannot be solved is frozen at its start positions ``x0``.
+    """
     vertex_count = x_tilde.shape[0]
     updated = x_tilde
     for zone_vertices, zone_impacts in zones:
         index = torch.as_tensor(zone_vertices, device=x_tilde.device)
+        key = zone_impacts.tobytes()
+        if key in solved:
+            updated = updated.index_copy(0, index, solved[key])
+            continue
         rows = torch.as_tensor(zone_impacts, device=x_tilde.device)
-        local = torch.full((vertex_count,), -1, dtype=torch.int64, device=x_tilde.device)
-        local[index] = torch.arange(index.shape[0], device=x_tilde.device)
-        g, h = zone_constraints(impacts.select(rows), geometry.select(rows), local, obstacle1, settings.thickness, len(zone_vertices))
-        zone_mass = mass[index]
-        w = (zone_mass * (1.0 / zone_mass).mean()).repeat_interleave(3)
-        target = x_tilde[index].reshape(-1).to(torch.float64)
-        solution = zone_qp(target, g.to(torch.float64), h.to(torch.float64), w.to(torch.float64), mode=settings.backward)
-        stats.qp_sizes.append((int(g.shape[1]), int(g.shape[0])))
-        updated = updated.index_copy(0, index, solution.to(x_tilde.dtype).reshape(-1, 3))
+        try:
+            if len(zone_impacts) * 3 * len(zone_vertices) > DENSE_ENTRY_LIMIT:
+                raise QPError("zone too large for the dense solvers", n=3 * len(zone_vertices), m=len(zone_impacts),
+                              iterations=0, residual=float("inf"))
+            local = torch.full((vertex_count,), -1, dtype=torch.int64, device=x_tilde.device)
+            local[index] = torch.arange(index.shape[0], device=x_tilde.device)
+            g, h = zone_constraints(impacts.select(rows), geometry.select(rows), local, obstacle1, settings.thickness, len(zone_vertices))
+            zone_mass = mass[index]
+            w = (zone_mass * (1.0 / zone_mass).mean()).repeat_interleave(3)
+            target = x_tilde[index].reshape(-1).to(torch.float64)
+            solution = zone_qp(target, g.to(torch.float64), h.to(torch.float64), w.to(torch.float64), mode=settings.backward)
+            stats.qp_sizes.append((int(g.shape[1]), int(g.shape[0])))
+            solved[key] = solution.to(x_tilde.dtype).reshape(-1, 3)
+        except QPError:
+            solved[key] = x0[index]
+            stats.rigid_zones += len(zone_vertices)
+        updated = updated.index_copy(0, index, solved[key])
     return updated
 
 

@@ -270,6 +270,11 @@ _DAQP_PRIMAL_LIMIT = 1000
 """Largest n for which DAQP gets the primal problem (it takes W as a dense n × n matrix, 8 MB at
 this size); larger zones get the m × m dual."""
 
+DENSE_ENTRY_LIMIT = 25_000_000
+"""Most entries (200 MB of float64) of a dense matrix the zone QP may form: ``G`` (m × n), the
+dual's m × m matrix, the least-distance method's QR. A larger zone is refused (``QPError``, and
+the impact-zone loop freezes it, its rigid fallback)."""
+
 
 def _solve_with_daqp(x_tilde, w_diag, G, h) -> "QPSolution | None":
     """Solve with DAQP (Arnström et al., a maintained dual active-set QP solver), if it succeeds.
@@ -285,7 +290,7 @@ def _solve_with_daqp(x_tilde, w_diag, G, h) -> "QPSolution | None":
     except ImportError:
         return None
     n, m = G.shape[1], G.shape[0]
-    if m == 0:
+    if m == 0 or (n > _DAQP_PRIMAL_LIMIT and m * m > DENSE_ENTRY_LIMIT):
         return None
     settings = dict(primal_tol=1e-12, dual_tol=1e-14)
     bupper = np.full(m, 1e30)
@@ -335,11 +340,17 @@ def solve_zone_qp(
 
     Raises:
         ValueError: Wrong shapes, NaN/inf, or non-positive weights.
-        QPError: Inconsistent constraints (no feasible z), the iteration cap, or a solution less
-            accurate than a relative KKT residual of 1e-8.
+        QPError: Inconsistent constraints (no feasible z), the iteration cap, a solution less
+            accurate than a relative KKT residual of 1e-8, or a zone larger than
+            ``DENSE_ENTRY_LIMIT``.
     """
     x_tilde, w_diag, G, h = _as_problem(x_tilde, w_diag, G, h)
     n, m = G.shape[1], G.shape[0]
+    if m * n > DENSE_ENTRY_LIMIT:
+        raise QPError(
+            f"zone too large for the dense solvers ({m} × {n} constraint matrix, limit {DENSE_ENTRY_LIMIT} entries)",
+            n=n, m=m, iterations=0, residual=np.inf,
+        )
     fast = _solve_with_daqp(x_tilde, w_diag, G, h)
     if fast is not None:
         return fast

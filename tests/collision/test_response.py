@@ -93,3 +93,16 @@ def test_the_original_64x64_pyramid_state_has_one_self_intersection():
         cg.Simulator(scene)
     with pytest.warns(UserWarning, match="not intersection-free"):
         cg.Simulator(scene, initial_intersections="warn")
+
+
+def test_a_zone_too_large_for_the_dense_solvers_is_frozen(monkeypatch):
+    """A zone over the dense-matrix budget is not solved but frozen at its start positions (the
+    rigid fallback): no crash, no intersection, and the statistics say so."""
+    import clothgrad.response.impact_zones as impact_zones
+
+    monkeypatch.setattr(impact_zones, "DENSE_ENTRY_LIMIT", 20)
+    sim, xs = run(scenes.fast_throw(), 3)
+    assert_no_intersections(sim, xs)
+    stats = sim.stats()
+    assert stats["rigid_zones"][0] > 0 and stats["impacts"][0] > 0
+    assert all(n * m <= 20 for step in stats["qp_sizes"] for n, m in step)
