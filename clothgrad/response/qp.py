@@ -516,14 +516,18 @@ def qr_adjoint(
     reflectors, pivots, tau, _, info = _lapack.dgeqp3(B[rows], lwork=2 * k + (k + 1) * 64, overwrite_a=1)
     _check_lapack("dgeqp3", info)
     pivots = pivots - 1
-    R = np.triu(reflectors[: min(rows.size, k)])
-    diag = np.abs(np.diag(R))
+    # R is the upper triangle of the factored matrix
+    diag = np.abs(reflectors.diagonal()[: min(rows.size, k)])
     rank = int(np.count_nonzero(diag > rank_tol * diag[0]))
-    R1, R2 = R[:rank, :rank], R[:rank, rank:]
+    R1 = np.triu(reflectors[:rank, :rank])
     independent = pivots[:rank]
     rotated = _apply_q(reflectors, tau, q[rows], transpose=True)  # Qᵀ q
-    solved = _solve_upper(R1, np.column_stack([rotated[:rank], R2 @ lam_scaled[pivots[rank:]]]))
-    mu, lam_transferred = solved[:, 0], lam_scaled[independent] + solved[:, 1]
+    if rank < k:
+        R2 = reflectors[:rank, rank:k]
+        solved = _solve_upper(R1, np.column_stack([rotated[:rank], R2 @ lam_scaled[pivots[rank:]]]))
+        mu, lam_transferred = solved[:, 0], lam_scaled[independent] + solved[:, 1]
+    else:
+        mu, lam_transferred = _solve_upper(R1, rotated[:rank, None])[:, 0], lam_scaled[independent]
     rotated[rank:] = 0.0
     projected = q.copy()
     projected[rows] -= _apply_q(reflectors, tau, rotated, transpose=False)  # Q1 Q1ᵀ q
