@@ -93,10 +93,6 @@ def _add_simulate(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--format", choices=("obj", "ply"), default="obj", help="frame files")
     parser.add_argument("--no-video", action="store_true", help="do not write video.mp4")
     parser.add_argument("--float32", action="store_true", help="simulate in float32")
-    parser.add_argument(
-        "--allow-initial-intersections", action="store_true",
-        help="simulate a scene whose initial state has intersections (warn instead of failing)",
-    )
     parser.set_defaults(run=_run_simulate)
 
 
@@ -108,7 +104,8 @@ def _run_simulate(args: argparse.Namespace) -> int:
         sim = Simulator(
             scene,
             dtype=torch.float32 if args.float32 else torch.float64,
-            initial_intersections="warn" if args.allow_initial_intersections else "error",
+            # e.g. the original 64 × 64 pyramid state: show it, with a warning (the API raises)
+            initial_intersections="warn",
         )
     except ValueError as error:
         raise _InputError(str(error)) from None

@@ -87,3 +87,22 @@ def test_experiment_ablation_quick_writes_table_json_and_plot(tmp_path: Path, ca
     assert case["speedup_size"] > 1 and case["speedup_runtime"] > 0
     assert case["qp_gradient_difference"] < 1e-8 and case["gradient_difference"] < 1e-8
     assert path.with_suffix(".png").stat().st_size > 0
+
+
+def test_simulate_warns_about_an_intersecting_start_and_runs(tmp_path: Path):
+    """A scene whose initial state has a crossing is simulated by the CLI, with a warning."""
+    scene = {
+        "frame_time": 0.01, "frame_steps": 1, "end_time": 0.02,
+        "cloths": [{"mesh": str(tmp_path / "sheet.obj"), "materials": [{"data": "materials/gray-interlock.json"}]}],
+        "obstacles": [{"mesh": str(tmp_path / "box.obj")}],
+    }
+    (tmp_path / "sheet.obj").write_text(
+        "v -0.2 -0.2 0\nv 0.2 -0.2 0\nv 0.2 0.2 0\nv -0.2 0.2 0\nf 1 2 3\nf 1 3 4\n"
+    )
+    (tmp_path / "box.obj").write_text(
+        "v -0.1 -0.1 -0.1\nv 0.1 -0.1 -0.1\nv 0 0.1 -0.1\nv 0 0 0.1\nf 1 3 2\nf 1 2 4\nf 2 3 4\nf 3 1 4\n"
+    )
+    path = tmp_path / "crossing.json"
+    path.write_text(json.dumps(scene))
+    with pytest.warns(UserWarning, match="not intersection-free"):
+        assert main(["simulate", str(path), "--steps", "1", "--out", str(tmp_path / "out"), "--no-video"]) == 0
