@@ -94,6 +94,15 @@ class ImpactDetector:
         ]
         return Impacts.concatenate(parts)
 
+    def retest(self, impacts: Impacts, x0: torch.Tensor, x1: torch.Tensor, thickness: float) -> Impacts:
+        """The narrow phase again for the pairs of ``impacts`` only (e.g. at another thickness):
+        the ones that come within ``thickness`` during the motion from ``x0`` to ``x1``."""
+        ee = impacts.edge_edge
+        return Impacts.concatenate([
+            self._narrow(impacts.vertices[~ee], impacts.pair[~ee], x0, x1, thickness, edge=False),
+            self._narrow(impacts.vertices[ee], impacts.pair[ee], x0, x1, thickness, edge=True),
+        ])
+
     def close_pairs(self, x: torch.Tensor, thickness: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Vertex–face and edge–edge pairs closer than ``thickness`` at positions ``x``.
 

@@ -71,12 +71,16 @@ def impact_geometry(
     y = (1.0 - t)[:, None, None] * s + t[:, None, None] * e
     weights = s.new_zeros(impacts.count, 4)
     normal = s.new_zeros(impacts.count, 3)
-    for mask, closest in ((~impacts.edge_edge, point_triangle), (impacts.edge_edge, edge_edge)):
-        rows = mask.nonzero()[:, 0]
+    for edges, closest in ((False, point_triangle), (True, edge_edge)):
+        rows = (impacts.edge_edge == edges).nonzero()[:, 0]
         if rows.numel():
             result = closest(y[rows])
             weights = weights.index_put((rows,), result.weights)
-            normal = normal.index_put((rows,), result.normal)
+            # touching primitives (as the CCD decides: separation <= 1e-9 of the largest coordinate)
+            # have the triangle's normal or e_A × e_B, not the (vanishing) separation direction
+            touching = result.distance.detach() <= 1e-9 * y[rows].detach().abs().amax((1, 2))
+            contact = torch.where(touching[:, None], _contact_normal(y[rows], edges=edges), result.normal)
+            normal = normal.index_put((rows,), contact)
     # the detector's values, the closest-point formulas' derivatives (the detector oriented its
     # normals toward the starting side; the formulas' normal points from B to A)
     orientation = torch.sign((impacts.normal * normal.detach()).sum(1, keepdim=True))
@@ -84,6 +88,22 @@ def impact_geometry(
         weights=impacts.weights + (weights - weights.detach()),
         normal=impacts.normal + orientation * (normal - normal.detach()),
     )
+
+
+def _contact_normal(y: torch.Tensor, *, edges: bool) -> torch.Tensor:
+    """Unit normal of touching primitives [N, 3]: e_A × e_B for rows (a0, a1, b0, b1), the
+    triangle's normal for rows (p, a, b, c)."""
+    if edges:
+        span = torch.linalg.cross(y[:, 1] - y[:, 0], y[:, 3] - y[:, 2])
+    else:
+        span = torch.linalg.cross(y[:, 2] - y[:, 1], y[:, 3] - y[:, 1])
+    return _unit(span)
+
+
+def _unit(v: torch.Tensor) -> torch.Tensor:
+    """Rows of ``v`` [N, 3] scaled to unit length (zero rows stay zero, with zero derivative)."""
+    length = v.norm(dim=1, keepdim=True)
+    return torch.where(length > 0, v / torch.where(length > 0, length, torch.ones_like(length)), torch.zeros_like(v))
 
 
 def _time_variation(impacts: Impacts, s: torch.Tensor, e: torch.Tensor, thickness: float) -> torch.Tensor:

@@ -131,18 +131,17 @@ def resolve_impacts(
         # after the first pass only pairs with a vertex moved by the last zone solves can change
         moved = None if previous_end is None else (end.detach() != previous_end).any(1)
         detected = detector.find(start.detach(), end.detach(), settings.detection_thickness, moved=moved)
+        new, crossing = _needing_constraints(detector, detected, seen, start.detach(), z, obstacle1, settings)
         previous_end = end.detach()
         stats.detection_seconds += time.perf_counter() - clock
-        new = _new_or_violated(detected, seen, z, obstacle1, settings.thickness)
         stats.zone_iterations = iteration
-        if new.count == 0:
+        if new.count + crossing.count == 0:
             return z, stats
         if iteration == settings.max_iterations:
             break
-        found.append(new)
-        geometry.append(
-            impact_geometry(new, start, end, settings.detection_thickness, time_gradient=settings.time_gradient)
-        )
+        for part, part_thickness in ((new, settings.detection_thickness), (crossing, 0.0)):
+            found.append(part)
+            geometry.append(impact_geometry(part, start, end, part_thickness, time_gradient=settings.time_gradient))
         impacts = Impacts.concatenate(found)
         stats.impacts = impacts.count
         zones = _zones(impacts, vertex_count)
@@ -153,33 +152,46 @@ def resolve_impacts(
         )
         stats.qp_seconds += time.perf_counter() - clock
     # rigid fallback: freeze (at their collision-free start positions) the zones still in contact
-    zones = _zones(Impacts.concatenate(found + [new]), vertex_count)
-    frozen = torch.as_tensor(_zone_vertices_touched(new, zones, vertex_count), device=z.device)
+    pending = Impacts.concatenate([new, crossing])
+    zones = _zones(Impacts.concatenate(found + [pending]), vertex_count)
+    frozen = torch.as_tensor(_zone_vertices_touched(pending, zones, vertex_count), device=z.device)
     z = torch.where(frozen[:, None], x0, z)
     stats.rigid_zones += int(frozen.sum())
-    remaining = detector.find(start, torch.cat([z, obstacle1]).detach(), settings.detection_thickness)
-    unresolved = remaining.select(~_satisfied(remaining, z, obstacle1, settings.thickness))
-    if unresolved.count:
+    end = torch.cat([z, obstacle1]).detach()
+    remaining = detector.find(start.detach(), end, settings.detection_thickness)
+    satisfied = _satisfied(remaining, z, obstacle1, settings.thickness)
+    unresolved = remaining.select(~satisfied).count + detector.retest(remaining.select(satisfied), start.detach(), end, 0.0).count
+    if unresolved:
         zone_sizes = [len(v) for v, _ in zones]
         dump = _dump(step, x0, x_tilde, obstacle0, obstacle1, mass)
-        raise CollisionResolutionError(step, settings.max_iterations, zone_sizes, unresolved.count, dump)
+        raise CollisionResolutionError(step, settings.max_iterations, zone_sizes, unresolved, dump)
     return z, stats
 
 
-def _new_or_violated(
-    impacts: Impacts, seen: set[tuple[bool, int, int]], z: torch.Tensor, obstacle1: torch.Tensor, thickness: float
-) -> Impacts:
-    """The impacts that need a (further) constraint; records their pairs as seen.
+def _needing_constraints(
+    detector: ImpactDetector, detected: Impacts, seen: set[tuple[bool, int, int]], start: torch.Tensor,
+    z: torch.Tensor, obstacle1: torch.Tensor, settings: ResponseSettings,
+) -> tuple[Impacts, Impacts]:
+    """The detected impacts that need a (further) constraint; records their pairs as seen.
 
-    A pair already constrained is detected again when it starts closer than the detection
-    thickness although its constraint keeps it δ apart at the end: it needs nothing more. It
-    does need a new constraint (with the new time, weights and normal) when its end position is
-    not separated along the new normal, e.g. after the geometry rotated away from the old one.
+    Returns ``(new, crossing)``:
+
+    - ``new``: pairs not seen before, and seen pairs whose end positions are not separated along
+      the newly detected normal (e.g. after the geometry rotated away from the old one);
+    - ``crossing``: seen pairs that are separated at the end but still touch during the step
+      (thickness-0 CCD), with the geometry at that contact. A pair that came within the detection
+      thickness at t = 0 (it started that close) is detected with the same time, weights and
+      normal on every pass, so its constraint, a linearization at t = 0, cannot stop it from
+      passing through its partner when the primitives rotate; the contact geometry can.
     """
-    keys = impacts.keys()
-    fresh = torch.tensor([key not in seen for key in keys], dtype=torch.bool, device=impacts.vertices.device)
+    keys = detected.keys()
+    fresh = torch.tensor([key not in seen for key in keys], dtype=torch.bool, device=detected.vertices.device)
     seen.update(keys)
-    return impacts.select(fresh | ~_satisfied(impacts, z, obstacle1, thickness))
+    satisfied = _satisfied(detected, z, obstacle1, settings.thickness)
+    new = detected.select(fresh | ~satisfied)
+    end = torch.cat([z, obstacle1]).detach()
+    crossing = detector.retest(detected.select(~fresh & satisfied), start, end, 0.0)
+    return new, crossing
 
 
 def _satisfied(impacts: Impacts, z: torch.Tensor, obstacle1: torch.Tensor, thickness: float) -> torch.Tensor:

@@ -106,3 +106,18 @@ def test_a_zone_too_large_for_the_dense_solvers_is_frozen(monkeypatch):
     stats = sim.stats()
     assert stats["rigid_zones"][0] > 0 and stats["impacts"][0] > 0
     assert all(n * m <= 20 for step in stats["qp_sizes"] for n, m in step)
+
+
+def test_pairs_that_start_close_do_not_pass_through_each_other():
+    """The original 64 × 64 pyramid state falls at 12 m/s with many pairs closer than the
+    detection thickness: a pair detected at t = 0 whose t = 0 constraint is satisfied at the end
+    can still cross during the step (it did, 12 times, before the thickness-0 re-test). After a
+    step, the one crossing the original state has is the only one."""
+    with pytest.warns(UserWarning, match="not intersection-free"):
+        sim = cg.Simulator(cg.load_scene("pyramid", resolution=64), initial_intersections="warn")
+    xs = sim.rollout(1)
+    faces = sim.faces.numpy()
+    before = intersections(xs[0].numpy(), faces)["self"]
+    after = intersections(xs[1].numpy(), faces)["self"]
+    assert len(before) == 1
+    assert {tuple(p) for p in after.tolist()} <= {tuple(p) for p in before.tolist()}
