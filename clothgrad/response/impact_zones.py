@@ -4,9 +4,11 @@ Loop: detect impacts between the start positions and the current end positions �
 impacts found so far into zones of cloth vertices that touch → for each zone solve
 ``min ½ (z − x̃)ᵀ W (z − x̃)  s.t.  G z + h <= 0`` (one row per impact:
 ``Σ_k w_k n·z_k >= δ``, obstacle vertices folded into ``h``) → detect again, until no new impact.
-A zone whose QP cannot be solved (too large for the dense solvers, or infeasible) and a zone that
-does not settle within the iteration budget fall back to a rigid (here: frozen — the zone keeps
-its start-of-step positions, which were collision-free) zone; if impacts remain
+A zone whose QP cannot be solved (too large for the dense solvers, or infeasible) moves rigidly
+(Bridson et al. 2002's rigid impact zones: the start positions translated and turned so that the
+zone's linear and angular momentum are those of the candidate motion); a zone that needs this
+again on a later pass, and zones that do not settle within the iteration budget, are frozen (they
+keep their start-of-step positions, which were collision-free); if impacts remain
 after that, ``CollisionResolutionError`` is raised with a dump of the state. Never a silently
 penetrating state.
 """
@@ -24,6 +26,7 @@ from scipy.sparse.csgraph import connected_components
 import torch
 
 from clothgrad.collision.detect import ImpactDetector, Impacts
+from clothgrad.collision.proximity import edge_edge, point_triangle
 from clothgrad.response.constraints import ImpactGeometry, impact_geometry, zone_constraints
 from clothgrad.response.qp import DENSE_ENTRY_LIMIT, QPError, zone_qp
 
@@ -124,20 +127,27 @@ def resolve_impacts(
     geometry: list[ImpactGeometry] = []
     seen: set[tuple[bool, int, int]] = set()
     solved: dict[bytes, torch.Tensor] = {}
+    rigid = torch.zeros(vertex_count, dtype=torch.bool, device=x0.device)
     previous_end: torch.Tensor | None = None
+    pending_vertices = torch.zeros(0, dtype=torch.int64, device=x0.device)
     for iteration in range(settings.max_iterations + 1):
         clock = time.perf_counter()
         end = torch.cat([z, obstacle1])
-        # after the first pass only pairs with a vertex moved by the last zone solves can change
-        moved = None if previous_end is None else (end.detach() != previous_end).any(1)
+        # after the first pass only pairs with a vertex moved by the last zone solves can change,
+        # and the pairs the last pass constrained must be tested again
+        changed = None if previous_end is None else (end.detach() != previous_end).any(1)
+        moved = None if changed is None else changed.index_fill(0, pending_vertices, True)
         detected = detector.find(start.detach(), end.detach(), settings.detection_thickness, moved=moved)
         new, crossing = _needing_constraints(detector, detected, seen, start.detach(), z, obstacle1, settings)
+        pending = Impacts.concatenate([new, crossing])
+        pending_vertices = pending.vertices.reshape(-1)
         previous_end = end.detach()
         stats.detection_seconds += time.perf_counter() - clock
         stats.zone_iterations = iteration
-        if new.count + crossing.count == 0:
+        if pending.count == 0:
             return z, stats
-        if iteration == settings.max_iterations:
+        # out of iterations, or the last solves moved nothing (rigid zones): the fallback
+        if iteration == settings.max_iterations or (changed is not None and not bool(changed.any())):
             break
         for part, part_thickness in ((new, settings.detection_thickness), (crossing, 0.0)):
             found.append(part)
@@ -148,19 +158,20 @@ def resolve_impacts(
         stats.zones = len(zones)
         clock = time.perf_counter()
         z = _solve_zones(
-            x0, x_tilde, zones, impacts, ImpactGeometry.concatenate(geometry), obstacle1, mass, settings, stats, solved
+            x0, x_tilde, zones, impacts, ImpactGeometry.concatenate(geometry), obstacle1, mass, settings, stats, solved,
+            rigid,
         )
         stats.qp_seconds += time.perf_counter() - clock
-    # rigid fallback: freeze (at their collision-free start positions) the zones still in contact
-    pending = Impacts.concatenate([new, crossing])
+    # last resort: freeze (at their collision-free start positions) the zones still in contact
     zones = _zones(Impacts.concatenate(found + [pending]), vertex_count)
     frozen = torch.as_tensor(_zone_vertices_touched(pending, zones, vertex_count), device=z.device)
     z = torch.where(frozen[:, None], x0, z)
     stats.rigid_zones += int(frozen.sum())
     end = torch.cat([z, obstacle1]).detach()
     remaining = detector.find(start.detach(), end, settings.detection_thickness)
-    satisfied = _satisfied(remaining, z, obstacle1, settings.thickness)
-    unresolved = remaining.select(~satisfied).count + detector.retest(remaining.select(satisfied), start.detach(), end, 0.0).count
+    remaining = remaining.select(~_touching_at_start(remaining, start.detach()))
+    # after the fallback only a contact (thickness 0) is a failure; pairs left closer than δ are not
+    unresolved = detector.retest(remaining, start.detach(), end, 0.0).count
     if unresolved:
         zone_sizes = [len(v) for v, _ in zones]
         dump = _dump(step, x0, x_tilde, obstacle0, obstacle1, mass)
@@ -183,7 +194,12 @@ def _needing_constraints(
       thickness at t = 0 (it started that close) is detected with the same time, weights and
       normal on every pass, so its constraint, a linearization at t = 0, cannot stop it from
       passing through its partner when the primitives rotate; the contact geometry can.
+
+    Pairs that already touch or intersect at the start of the step are left out: no constraint
+    can separate them consistently (an intersection-free start has none; a start accepted with
+    ``initial_intersections="warn"`` keeps its crossings).
     """
+    detected = detected.select(~_touching_at_start(detected, start))
     keys = detected.keys()
     fresh = torch.tensor([key not in seen for key in keys], dtype=torch.bool, device=detected.vertices.device)
     seen.update(keys)
@@ -192,6 +208,18 @@ def _needing_constraints(
     end = torch.cat([z, obstacle1]).detach()
     crossing = detector.retest(detected.select(~fresh & satisfied), start, end, 0.0)
     return new, crossing
+
+
+def _touching_at_start(impacts: Impacts, start: torch.Tensor) -> torch.Tensor:
+    """Impacts [K] whose primitives touch or cross at the start (distance <= 1e-9 of the largest
+    coordinate, the CCD's touching threshold)."""
+    x = start[impacts.vertices]
+    distance = torch.zeros(impacts.count, dtype=x.dtype, device=x.device)
+    for edges, closest in ((False, point_triangle), (True, edge_edge)):
+        rows = (impacts.edge_edge == edges).nonzero()[:, 0]
+        if rows.numel():
+            distance[rows] = closest(x[rows]).distance
+    return (impacts.time == 0) & (distance <= 1e-9 * x.abs().amax((1, 2)))
 
 
 def _satisfied(impacts: Impacts, z: torch.Tensor, obstacle1: torch.Tensor, thickness: float) -> torch.Tensor:
@@ -237,12 +265,14 @@ def _zone_vertices_touched(impacts: Impacts, zones, vertex_count: int) -> np.nda
 def _solve_zones(
     x0: torch.Tensor, x_tilde: torch.Tensor, zones, impacts: Impacts, geometry: ImpactGeometry, obstacle1: torch.Tensor,
     mass: torch.Tensor, settings: ResponseSettings, stats: ResponseStats, solved: dict[bytes, torch.Tensor],
+    rigid: torch.Tensor,
 ) -> torch.Tensor:
     """Each zone's QP from the target ``x_tilde`` with all of the zone's impacts so far.
 
     ``solved`` maps a zone's impact indices to its solution [n, 3] from an earlier pass: a zone
     whose impacts did not change has the same QP, so it is not solved again. A zone whose QP
-    cannot be solved is frozen at its start positions ``x0``.
+    cannot be solved moves rigidly (``_rigid_motion``), or is frozen at ``x0`` when it holds
+    vertices that moved rigidly on an earlier pass; ``rigid`` [V] marks those vertices (updated).
     """
     vertex_count = x_tilde.shape[0]
     updated = x_tilde
@@ -267,10 +297,40 @@ def _solve_zones(
             stats.qp_sizes.append((int(g.shape[1]), int(g.shape[0])))
             solved[key] = solution.to(x_tilde.dtype).reshape(-1, 3)
         except QPError:
-            solved[key] = x0[index]
+            again = bool(rigid[index].any())
+            solved[key] = x0[index] if again else _rigid_motion(x0[index], x_tilde[index], mass[index])
+            rigid[index] = True
             stats.rigid_zones += len(zone_vertices)
         updated = updated.index_copy(0, index, solved[key])
     return updated
+
+
+def _rigid_motion(start: torch.Tensor, target: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:
+    """The rigid motion of a zone with the linear and angular momentum of its target motion.
+
+    Args:
+        start: Start positions [m], [n, 3] (collision-free among themselves).
+        target: Candidate end positions [m], [n, 3].
+        mass: Vertex masses [kg], [n].
+
+    Returns:
+        ``c + t + R (x0 − c)`` [n, 3]: ``c`` the start centre of mass, ``t`` the mass-weighted mean
+        displacement, ``R = exp([ω]×)`` with ``I ω = Σ m (x0 − c) × (x̃ − x0 − t)`` (``I`` the
+        inertia tensor about ``c``; its pseudo-inverse where the zone is a point or a line).
+    """
+    weight = mass[:, None]
+    total = mass.sum()
+    centre = (weight * start).sum(0) / total
+    displacement = target - start
+    translation = (weight * displacement).sum(0) / total
+    arm = start - centre
+    momentum = (weight * torch.linalg.cross(arm, displacement - translation)).sum(0)
+    eye = torch.eye(3, dtype=start.dtype, device=start.device)
+    inertia = (mass[:, None, None] * ((arm * arm).sum(1)[:, None, None] * eye - arm[:, :, None] * arm[:, None, :])).sum(0)
+    wx, wy, wz = torch.linalg.pinv(inertia) @ momentum
+    zero = torch.zeros_like(wx)
+    skew = torch.stack([torch.stack([zero, -wz, wy]), torch.stack([wz, zero, -wx]), torch.stack([-wy, wx, zero])])
+    return centre + translation + arm @ torch.linalg.matrix_exp(skew).T
 
 
 def _dump(step, x0, x_tilde, obstacle0, obstacle1, mass) -> str:

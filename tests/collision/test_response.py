@@ -95,9 +95,9 @@ def test_the_original_64x64_pyramid_state_has_one_self_intersection():
         cg.Simulator(scene, initial_intersections="warn")
 
 
-def test_a_zone_too_large_for_the_dense_solvers_is_frozen(monkeypatch):
-    """A zone over the dense-matrix budget is not solved but frozen at its start positions (the
-    rigid fallback): no crash, no intersection, and the statistics say so."""
+def test_a_zone_too_large_for_the_dense_solvers_moves_rigidly(monkeypatch):
+    """A zone over the dense-matrix budget is not solved but moved rigidly (the rigid fallback):
+    no crash, no intersection, and the statistics say so."""
     import clothgrad.response.impact_zones as impact_zones
 
     monkeypatch.setattr(impact_zones, "DENSE_ENTRY_LIMIT", 20)
@@ -106,6 +106,27 @@ def test_a_zone_too_large_for_the_dense_solvers_is_frozen(monkeypatch):
     stats = sim.stats()
     assert stats["rigid_zones"][0] > 0 and stats["impacts"][0] > 0
     assert all(n * m <= 20 for step in stats["qp_sizes"] for n, m in step)
+
+
+def test_rigid_motion_keeps_shape_and_momentum():
+    """The rigid fallback moves a zone as a rigid body: distances are kept, the linear momentum
+    is the candidate motion's, and a candidate that is itself rigid is reproduced."""
+    from clothgrad.response.impact_zones import _rigid_motion
+
+    g = torch.Generator().manual_seed(0)
+    start = torch.randn(6, 3, generator=g, dtype=torch.float64)
+    mass = torch.rand(6, generator=g, dtype=torch.float64) + 0.5
+    target = start + 0.1 * torch.randn(6, 3, generator=g, dtype=torch.float64)
+    moved = _rigid_motion(start, target, mass)
+    torch.testing.assert_close(torch.cdist(moved, moved), torch.cdist(start, start))
+    torch.testing.assert_close((mass[:, None] * (moved - start)).sum(0), (mass[:, None] * (target - start)).sum(0))
+    angle = torch.tensor(0.05, dtype=torch.float64)
+    turn = torch.tensor([[torch.cos(angle), -torch.sin(angle), 0], [torch.sin(angle), torch.cos(angle), 0], [0, 0, 1]], dtype=torch.float64)
+    rigid = start @ turn.T + torch.tensor([0.01, 0.02, -0.03], dtype=torch.float64)
+    # angular momentum matches a finite rotation to second order in the angle
+    torch.testing.assert_close(_rigid_motion(start, rigid, mass), rigid, rtol=0, atol=1e-3)
+    single = _rigid_motion(start[:1], target[:1], mass[:1])
+    torch.testing.assert_close(single, target[:1])
 
 
 def test_pairs_that_start_close_do_not_pass_through_each_other():
