@@ -175,7 +175,7 @@ def resolve_impacts(
     if unresolved:
         zone_sizes = [len(v) for v, _ in zones]
         dump = _dump(step, x0, x_tilde, obstacle0, obstacle1, mass)
-        raise CollisionResolutionError(step, settings.max_iterations, zone_sizes, unresolved, dump)
+        raise CollisionResolutionError(step, stats.zone_iterations, zone_sizes, unresolved, dump)
     return z, stats
 
 

@@ -142,3 +142,21 @@ def test_pairs_that_start_close_do_not_pass_through_each_other():
     after = intersections(xs[1].numpy(), faces)["self"]
     assert len(before) == 1
     assert {tuple(p) for p in after.tolist()} <= {tuple(p) for p in before.tolist()}
+
+
+def test_unresolvable_contact_raises_collision_resolution_error():
+    """A ceiling driven through a sheet lying on a floor leaves it nowhere to go: the step raises
+    ``CollisionResolutionError`` with the step, the zone sizes, the remaining contacts and a
+    replayable dump, instead of returning a penetrating state."""
+    sheet = scenes.sheet(2, 0.2, origin=(-0.1, -0.1, 0.01))
+    sim = cg.Simulator(scenes.scene(sheet, obstacles=[scenes.plane(0.6, z=0.0), scenes.plane(0.6, z=0.02)]))
+    start = sim.obstacle_vertices(0)
+    end = start.clone()
+    end[4:, 2] = -0.01  # the ceiling's vertices, below the floor at the end of the step
+    with pytest.raises(cg.CollisionResolutionError, match="collision response failed at step 0") as failure:
+        sim.step(sim.initial_state(), obstacle_vertices=torch.stack([start, end]))
+    error = failure.value
+    assert error.step == 0 and error.remaining > 0 and error.zone_sizes and error.iterations >= 1
+    dump = torch.load(error.dump)
+    assert set(dump) == {"x0", "x_tilde", "obstacle0", "obstacle1", "mass"}
+    torch.testing.assert_close(dump["obstacle1"], end)
