@@ -143,3 +143,18 @@ def test_long_contact_rich_rollout_has_finite_gradients():
     assert len(sim.stats()["impacts"]) == 100
     assert bool(torch.isfinite(v0.grad).all()) and bool(torch.isfinite(params.density.grad))
     assert float(v0.grad.abs().max()) > 0
+
+
+def test_checkpointing_through_contact_gives_the_same_gradient(case):
+    """Recomputing checkpointed segments in backward re-runs detection and zone QPs: same impacts,
+    same gradient (to round-off)."""
+    kind, sim, _, start = case
+    grads = []
+    for every in (None, 1, 2):
+        v0 = start.v.clone().requires_grad_(True)
+        xs = sim.rollout(STEPS, state=cg.State(x=start.x, v=v0), checkpoint_every=every)
+        (grad,) = torch.autograd.grad(xs[-1].abs().mean(), v0)
+        grads.append(grad)
+    assert sum(sim.stats()["impacts"]) > 0
+    for other in grads[1:]:
+        torch.testing.assert_close(other, grads[0], rtol=1e-10, atol=1e-12 * float(grads[0].abs().max()))
