@@ -22,6 +22,7 @@ does not change which impacts happen (``h`` small enough, configurations not deg
 
 from __future__ import annotations
 
+import math
 import zlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -36,7 +37,8 @@ class DirectionCheck:
     Attributes:
         analytic: Autograd's directional derivative ``∇L · d``.
         numeric: The central difference along ``d``.
-        relative_error: ``|analytic − numeric| / max(|analytic|, |numeric|)`` (0 when both are 0).
+        relative_error: ``|analytic − numeric| / max(|analytic|, |numeric|)`` (0 when both are 0,
+            inf when either is NaN or inf).
     """
 
     analytic: float
@@ -103,12 +105,18 @@ def gradcheck(
 
     Raises:
         TypeError: An input that is not a float64 tensor, or a loss that is not a scalar tensor.
-        ValueError: No inputs, a non-finite input, or non-positive ``step``/``directions``.
+        ValueError: No inputs, a non-finite input, a non-positive ``step``, ``directions`` or
+            scale, or a negative ``tolerance``.
     """
     if not inputs:
         raise ValueError("gradcheck needs at least one input")
-    if not (step > 0) or not isinstance(directions, int) or directions < 1:
-        raise ValueError(f"step must be > 0 and directions a positive int, got step={step}, directions={directions}")
+    if isinstance(directions, bool) or not isinstance(directions, int) or directions < 1:
+        raise ValueError(f"directions must be a positive int, got {directions!r}")
+    if not (step > 0) or not (tolerance >= 0):
+        raise ValueError(f"step must be > 0 and tolerance >= 0, got step={step}, tolerance={tolerance}")
+    for name, scale in (scales or {}).items():
+        if not (scale > 0) or scale == float("inf"):
+            raise ValueError(f"gradcheck scale of {name!r} must be positive and finite, got {scale}")
     for name, value in inputs.items():
         if not isinstance(value, torch.Tensor) or value.dtype != torch.float64:
             found = getattr(value, "dtype", type(value).__name__)
@@ -120,7 +128,8 @@ def gradcheck(
     for name, value in base.items():
         leaf = value.clone().requires_grad_(True)
         total = _scalar(loss(**{**base, name: leaf}), name)
-        (grad,) = torch.autograd.grad(total, leaf, allow_unused=True)
+        # a loss that does not depend on the input has a zero gradient
+        grad = torch.autograd.grad(total, leaf, allow_unused=True)[0] if total.requires_grad else None
         grad = torch.zeros_like(value) if grad is None else grad
         generator = torch.Generator().manual_seed(seed + zlib.crc32(name.encode()))
         scale = (scales or {}).get(name)
@@ -135,7 +144,10 @@ def gradcheck(
             numeric = float((plus - minus) / (2 * step))
             analytic = float((grad * direction).sum())
             size = max(abs(analytic), abs(numeric))
-            error = abs(analytic - numeric) / size if size > 0 else 0.0
+            if not (math.isfinite(analytic) and math.isfinite(numeric)):
+                error = math.inf
+            else:
+                error = abs(analytic - numeric) / size if size > 0 else 0.0
             results.append(DirectionCheck(analytic=analytic, numeric=numeric, relative_error=error))
         checks[name] = results
     return GradientReport(checks=checks, tolerance=tolerance)

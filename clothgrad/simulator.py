@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 import warnings
@@ -132,6 +133,8 @@ class Simulator:
     def obstacle_trajectory(self, num_steps: int) -> torch.Tensor:
         """Scripted obstacle positions at steps ``0 … num_steps`` [m], [num_steps + 1, Vo, 3]
         (a starting point for an ``obstacle_vertices`` input to optimize)."""
+        if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 0:
+            raise ValueError(f"num_steps must be a non-negative int, got {num_steps!r}")
         return torch.stack([self.obstacle_vertices(k) for k in range(num_steps + 1)])
 
     @property
@@ -187,7 +190,9 @@ class Simulator:
             The next state.
 
         Raises:
-            SimulationError: Non-finite or runaway result (with the step number).
+            SimulationError: Non-finite or runaway result (with the step number);
+                ``CollisionResolutionError`` (a ``SimulationError``) when the collision response
+                cannot make the step intersection-free.
         """
         params = self._checked_params(params)
         self._check_state(state)
@@ -239,6 +244,11 @@ class Simulator:
             check_tensor("handle_targets", handle_targets, shape, dtype=self.dtype, device=self.device)
         if isinstance(obstacle_vertices, torch.Tensor):
             self._check_obstacles(obstacle_vertices, num_steps)
+        elif obstacle_vertices is not None and not callable(obstacle_vertices):
+            raise TypeError(
+                "obstacle_vertices must be a torch.Tensor [T + 1, Vo, 3], a callable step -> [Vo, 3] or None, "
+                f"got {type(obstacle_vertices).__name__}"
+            )
 
         self._stats = {}
         positions = [state.x]
@@ -353,13 +363,13 @@ class Simulator:
             Lists with one entry per step: ``impacts`` (impacts resolved), ``zones``,
             ``zone_iterations``, ``qp_sizes`` ((n, m) of each zone QP solved; a zone whose impacts
             did not change since the previous pass keeps its solution), ``rigid_zones``
-            (vertices frozen at their start positions by the rigid fallback: zones whose QP is
-            too large or infeasible, or that did not settle), ``proximity_pairs`` (pairs within the repulsion
+            (distinct cloth vertices moved rigidly, for zones whose QP is too large or infeasible,
+            or frozen at their start positions, for zones that did not settle), ``proximity_pairs`` (pairs within the repulsion
             thickness at the start of the step), and wall times [s]: ``physics_seconds`` (implicit step),
             ``detection_seconds`` (broad + narrow phase), ``qp_seconds`` (zone QPs).
         """
         steps = sorted(self._stats)
-        return {key: [self._stats[n].get(key, _NO_COLLISIONS.get(key)) for n in steps] for key in _STAT_KEYS}
+        return {key: [copy.copy(self._stats[n].get(key, _NO_COLLISIONS.get(key))) for n in steps] for key in _STAT_KEYS}
 
     def _check_blow_up(self, step: int, x: torch.Tensor, v: torch.Tensor) -> None:
         if not bool(torch.isfinite(x).all() and torch.isfinite(v).all()):

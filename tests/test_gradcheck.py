@@ -60,3 +60,26 @@ def test_rejects_what_it_cannot_check():
         cg.gradcheck(lambda x: x * 2, {"x": x})
     with pytest.raises(ValueError, match="at least one input"):
         cg.gradcheck(lambda: torch.zeros(()), {})
+    with pytest.raises(ValueError, match="scale"):
+        cg.gradcheck(lambda x: x.sum(), {"x": x}, scales={"x": 0.0})
+    with pytest.raises(ValueError, match="directions"):
+        cg.gradcheck(lambda x: x.sum(), {"x": x}, directions=True)
+
+
+class _NanSquare(torch.autograd.Function):
+    """x² with a NaN backward."""
+
+    @staticmethod
+    def forward(ctx, x):
+        return x * x
+
+    @staticmethod
+    def backward(ctx, grad):
+        return torch.full_like(grad, float("nan"))
+
+
+def test_nan_gradient_fails_and_constant_loss_passes():
+    x = torch.linspace(0.5, 2.0, 5, dtype=torch.float64)
+    assert not cg.gradcheck(lambda x: _NanSquare.apply(x).sum(), {"x": x}).ok
+    constant = cg.gradcheck(lambda x: torch.tensor(1.0, dtype=torch.float64), {"x": x})
+    assert constant.ok and constant.checks["x"][0].analytic == 0.0

@@ -92,6 +92,10 @@ def test_bad_obstacle_positions():
     trajectory[1, 0, 2] = float("nan")
     with pytest.raises(ValueError, match="obstacle_vertices contains NaN"):
         sim.rollout(3, obstacle_vertices=trajectory)
+    with pytest.raises(TypeError, match="obstacle_vertices must be a torch.Tensor"):
+        sim.rollout(3, obstacle_vertices=sim.obstacle_trajectory(3).numpy())
+    with pytest.raises(ValueError, match="num_steps"):
+        sim.obstacle_trajectory(-1)
 
 
 def test_bad_simulator_options():

@@ -25,11 +25,10 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-import torch
 
 from clothgrad import Simulator, State, load_scene
 from clothgrad.benchmarks.environment import format_columns, library_versions, machine_info, write_json
-from clothgrad.response.qp import ADJOINTS, RecordedBackward, record_backwards
+from clothgrad.response import ADJOINTS, RecordedBackward, record_backwards
 
 PAPER_TABLE_1 = {
     16: {"kkt_size": "599 ± 76", "kkt_runtime": "0.33 ± 0.13", "qr_size": "66 ± 26", "qr_runtime": "0.013 ± 0.0019", "speedup_size": 8.9, "speedup_runtime": 25},

@@ -27,12 +27,13 @@ import torch
 
 from clothgrad.collision.detect import ImpactDetector, Impacts
 from clothgrad.collision.proximity import edge_edge, point_triangle
+from clothgrad.errors import SimulationError
 from clothgrad.response.constraints import ImpactGeometry, impact_geometry, zone_constraints
 from clothgrad.response.qp import DENSE_ENTRY_LIMIT, QPError, zone_qp
 
 
-class CollisionResolutionError(RuntimeError):
-    """Impact zones failed to make a step collision-free.
+class CollisionResolutionError(SimulationError):
+    """Impact zones failed to make a step collision-free (a ``SimulationError``).
 
     Attributes:
         step: The step index.
@@ -44,9 +45,10 @@ class CollisionResolutionError(RuntimeError):
 
     def __init__(self, step: int, iterations: int, zone_sizes: list[int], remaining: int, dump: str):
         super().__init__(
-            f"collision response failed at step {step}: {remaining} impacts remain after {iterations} "
+            step,
+            f"collision response failed: {remaining} impacts remain after {iterations} "
             f"impact-zone iterations (zone sizes {zone_sizes[:10]}{'...' if len(zone_sizes) > 10 else ''}); "
-            f"state dumped to {dump}"
+            f"state dumped to {dump}",
         )
         self.step, self.iterations, self.zone_sizes, self.remaining, self.dump = step, iterations, zone_sizes, remaining, dump
 
@@ -59,7 +61,7 @@ class ResponseStats:
     zones: int = 0
     zone_iterations: int = 0
     qp_sizes: list[tuple[int, int]] = field(default_factory=list)
-    rigid_zones: int = 0
+    rigid_zones: int = 0  # distinct cloth vertices moved rigidly or frozen by the fallbacks
     detection_seconds: float = 0.0
     qp_seconds: float = 0.0
 
@@ -145,6 +147,7 @@ def resolve_impacts(
         stats.detection_seconds += time.perf_counter() - clock
         stats.zone_iterations = iteration
         if pending.count == 0:
+            stats.rigid_zones = int(rigid.sum())
             return z, stats
         # out of iterations, or the last solves moved nothing (rigid zones): the fallback
         if iteration == settings.max_iterations or (changed is not None and not bool(changed.any())):
@@ -166,7 +169,7 @@ def resolve_impacts(
     zones = _zones(Impacts.concatenate(found + [pending]), vertex_count)
     frozen = torch.as_tensor(_zone_vertices_touched(pending, zones, vertex_count), device=z.device)
     z = torch.where(frozen[:, None], x0, z)
-    stats.rigid_zones += int(frozen.sum())
+    stats.rigid_zones = int((rigid | frozen).sum())
     end = torch.cat([z, obstacle1]).detach()
     remaining = detector.find(start.detach(), end, settings.detection_thickness)
     remaining = remaining.select(~_touching_at_start(remaining, start.detach()))
@@ -283,10 +286,11 @@ def _solve_zones(
             updated = updated.index_copy(0, index, solved[key])
             continue
         rows = torch.as_tensor(zone_impacts, device=x_tilde.device)
+        n, m = 3 * len(zone_vertices), len(zone_impacts)
         try:
-            if len(zone_impacts) * 3 * len(zone_vertices) > DENSE_ENTRY_LIMIT:
-                raise QPError("zone too large for the dense solvers", n=3 * len(zone_vertices), m=len(zone_impacts),
-                              iterations=0, residual=float("inf"))
+            # the kkt backward forms the (n + m) × (n + m) matrix
+            if m * n > DENSE_ENTRY_LIMIT or (settings.backward == "kkt" and (n + m) ** 2 > DENSE_ENTRY_LIMIT):
+                raise QPError("zone too large for the dense solvers", n=n, m=m, iterations=0, residual=float("inf"))
             local = torch.full((vertex_count,), -1, dtype=torch.int64, device=x_tilde.device)
             local[index] = torch.arange(index.shape[0], device=x_tilde.device)
             g, h = zone_constraints(impacts.select(rows), geometry.select(rows), local, obstacle1, settings.thickness, len(zone_vertices))
@@ -300,7 +304,6 @@ def _solve_zones(
             again = bool(rigid[index].any())
             solved[key] = x0[index] if again else _rigid_motion(x0[index], x_tilde[index], mass[index])
             rigid[index] = True
-            stats.rigid_zones += len(zone_vertices)
         updated = updated.index_copy(0, index, solved[key])
     return updated
 

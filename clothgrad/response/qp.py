@@ -25,7 +25,6 @@ constraints, size k, on the coordinates they touch); ``qp_backward_kkt`` is the 
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -655,7 +654,7 @@ def record_backwards() -> Iterator[list[RecordedBackward]]:
     try:
         yield recorded
     finally:
-        _recordings.remove(recorded)
+        _recordings[:] = [r for r in _recordings if r is not recorded]
 
 
 class ZoneQP(torch.autograd.Function):
@@ -692,7 +691,7 @@ class ZoneQP(torch.autograd.Function):
     def backward(ctx, grad_z):  # type: ignore[override]
         grad = grad_z.detach().cpu().numpy()
         for recorded in _recordings:
-            recorded.append(RecordedBackward(sol=ctx.sol, problem=ctx.problem, grad_z=grad))
+            recorded.append(RecordedBackward(sol=ctx.sol, problem=ctx.problem, grad_z=grad.copy()))
         grads = ADJOINTS[ctx.mode](ctx.sol, *ctx.problem, grad)
         like = dict(dtype=grad_z.dtype, device=grad_z.device)
         return (

@@ -97,21 +97,35 @@ def test_the_original_64x64_pyramid_state_has_one_self_intersection():
 
 def test_a_zone_too_large_for_the_dense_solvers_moves_rigidly(monkeypatch):
     """A zone over the dense-matrix budget is not solved but moved rigidly (the rigid fallback):
-    no crash, no intersection, and the statistics say so."""
+    a sheet dropped onto another moves with the resting one as one rigid body, shape kept, no
+    intersection, and the statistics say so."""
     import clothgrad.response.impact_zones as impact_zones
 
+    moves = []
+    rigid_motion = impact_zones._rigid_motion
+
+    def recording(start, target, mass):
+        moved = rigid_motion(start, target, mass)
+        moves.append((start, moved))
+        return moved
+
     monkeypatch.setattr(impact_zones, "DENSE_ENTRY_LIMIT", 20)
-    sim, xs = run(scenes.fast_throw(), 3)
+    monkeypatch.setattr(impact_zones, "_rigid_motion", recording)
+    sim, xs = run(scenes.stacked_sheets(), 1)
     assert_no_intersections(sim, xs)
-    stats = sim.stats()
-    assert stats["rigid_zones"][0] > 0 and stats["impacts"][0] > 0
-    assert all(n * m <= 20 for step in stats["qp_sizes"] for n, m in step)
+    start, moved = moves[-1]
+    assert start.shape[0] == sim.stats()["rigid_zones"][0] > 30
+    assert float((moved - start).norm(dim=1).min()) > 1e-4, "the zone moved, it was not frozen"
+    torch.testing.assert_close(torch.cdist(moved, moved), torch.cdist(start, start))
+    # every rigidly moved vertex is in the step's result (cdist itself rounds at ~1e-9)
+    assert float(torch.cdist(moved, xs[1]).min(1).values.max()) < 1e-8, "the step kept the rigid motion"
+    assert sim.stats()["qp_sizes"] == [[]]
 
 
 def test_rigid_motion_keeps_shape_and_momentum():
     """The rigid fallback moves a zone as a rigid body: distances are kept, the linear momentum
     is the candidate motion's, and a candidate that is itself rigid is reproduced."""
-    from clothgrad.response.impact_zones import _rigid_motion
+    from clothgrad.response.impact_zones import _rigid_motion  # the function itself (private)
 
     g = torch.Generator().manual_seed(0)
     start = torch.randn(6, 3, generator=g, dtype=torch.float64)
@@ -153,7 +167,7 @@ def test_unresolvable_contact_raises_collision_resolution_error():
     start = sim.obstacle_vertices(0)
     end = start.clone()
     end[4:, 2] = -0.01  # the ceiling's vertices, below the floor at the end of the step
-    with pytest.raises(cg.CollisionResolutionError, match="collision response failed at step 0") as failure:
+    with pytest.raises(cg.CollisionResolutionError, match="at step 0: collision response failed") as failure:
         sim.step(sim.initial_state(), obstacle_vertices=torch.stack([start, end]))
     error = failure.value
     assert error.step == 0 and error.remaining > 0 and error.zone_sizes and error.iterations >= 1

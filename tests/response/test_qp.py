@@ -465,3 +465,21 @@ def test_zone_qp_rejects_bad_arguments():
     (grad_x,) = torch.autograd.grad(z.sum(), x)
     expected = qp_backward_qr(solve_zone_qp(*p.data), *p.data, np.ones(12)).x_tilde
     torch.testing.assert_close(grad_x, torch.tensor(expected), rtol=1e-12, atol=0.0)
+
+
+def test_nested_backward_recordings_each_see_their_calls():
+    """``record_backwards`` blocks nest: the outer one sees every backward call, the inner one
+    only those inside it; leaving them in order works even while both are empty."""
+    from clothgrad.response import record_backwards
+
+    x = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+    G = torch.tensor([[0.0, 0.0, -1.0]], dtype=torch.float64)
+    h = torch.tensor([0.1], dtype=torch.float64)
+    w = np.ones(3)
+    with record_backwards() as outer:
+        with record_backwards() as inner:
+            pass
+        with record_backwards() as second:
+            zone_qp(x, G, h, w).sum().backward()
+        zone_qp(x, G, h, w).sum().backward()
+    assert len(inner) == 0 and len(second) == 1 and len(outer) == 2
