@@ -357,7 +357,9 @@ class Simulator:
         return x, (x - state.x) / self.dt
 
     def stats(self) -> dict[str, list]:
-        """Per-step collision statistics of the steps since the last ``rollout`` began.
+        """Per-step collision statistics of the steps since the last ``rollout`` began, one entry
+        per step index in increasing order (a step index simulated twice, e.g. by recomputation
+        under checkpointing or by ``step`` from the same state, keeps its last record).
 
         Returns:
             Lists with one entry per step: ``impacts`` (impacts resolved), ``zones``,
