@@ -29,6 +29,22 @@ class ClosestPoints:
     normal: torch.Tensor
 
 
+def closest_points(x: torch.Tensor, edge_edge_rows: torch.Tensor) -> ClosestPoints:
+    """Closest points of mixed pairs: ``x`` [N, 4, 3] rows are edge–edge where
+    ``edge_edge_rows`` (bool [N]) is set, vertex–face elsewhere."""
+    weights = x.new_zeros(x.shape[0], 4)
+    distance = x.new_zeros(x.shape[0])
+    normal = x.new_zeros(x.shape[0], 3)
+    for edges, closest in ((False, point_triangle), (True, edge_edge)):
+        rows = (edge_edge_rows == edges).nonzero()[:, 0]
+        if rows.numel():
+            result = closest(x[rows])
+            weights = weights.index_put((rows,), result.weights)
+            distance = distance.index_put((rows,), result.distance)
+            normal = normal.index_put((rows,), result.normal)
+    return ClosestPoints(weights=weights, distance=distance, normal=normal)
+
+
 def point_triangle(x: torch.Tensor) -> ClosestPoints:
     """Closest points of point p and triangle (a, b, c); ``x`` [N, 4, 3] rows (p, a, b, c)."""
     p, a, b, c = x.unbind(1)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import torch
 
-from clothgrad.collision.proximity import edge_edge, point_triangle
+from clothgrad.collision.proximity import closest_points
 
 
 @dataclass
@@ -56,17 +56,8 @@ def repulsion_forces(positions: torch.Tensor, contacts: ContactPairs, thickness:
         contacts: The close pairs.
         thickness: Repulsion thickness δ_r [m].
     """
-    x = positions[contacts.vertices]
-    ee = contacts.edge_edge
-    weights = x.new_zeros(x.shape[0], 4)
-    normal = x.new_zeros(x.shape[0], 3)
-    distance = x.new_zeros(x.shape[0])
-    for mask, closest in ((~ee, point_triangle), (ee, edge_edge)):
-        if bool(mask.any()):
-            result = closest(x[mask])
-            weights = weights.index_put((mask.nonzero()[:, 0],), result.weights)
-            normal = normal.index_put((mask.nonzero()[:, 0],), result.normal)
-            distance = distance.index_put((mask.nonzero()[:, 0],), result.distance)
+    closest = closest_points(positions[contacts.vertices], contacts.edge_edge)
+    weights, normal, distance = closest.weights, closest.normal, closest.distance
     depth = torch.clamp(thickness - distance, min=0.0)
     k = contacts.stiffness
     magnitude = k * depth**2 / (2 * thickness)

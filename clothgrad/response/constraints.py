@@ -25,7 +25,7 @@ import torch
 
 from clothgrad.collision.ccd import impact_time_gradient
 from clothgrad.collision.detect import Impacts
-from clothgrad.collision.proximity import edge_edge, point_triangle
+from clothgrad.collision.proximity import closest_points
 
 
 @dataclass
@@ -69,18 +69,12 @@ def impact_geometry(
     if time_gradient:
         t = t + _time_variation(impacts, s, e, detection_thickness)
     y = (1.0 - t)[:, None, None] * s + t[:, None, None] * e
-    weights = s.new_zeros(impacts.count, 4)
-    normal = s.new_zeros(impacts.count, 3)
-    for edges, closest in ((False, point_triangle), (True, edge_edge)):
-        rows = (impacts.edge_edge == edges).nonzero()[:, 0]
-        if rows.numel():
-            result = closest(y[rows])
-            weights = weights.index_put((rows,), result.weights)
-            # touching primitives (as the CCD decides: separation <= 1e-9 of the largest coordinate)
-            # have the triangle's normal or e_A × e_B, not the (vanishing) separation direction
-            touching = result.distance.detach() <= 1e-9 * y[rows].detach().abs().amax((1, 2))
-            contact = torch.where(touching[:, None], _contact_normal(y[rows], edges=edges), result.normal)
-            normal = normal.index_put((rows,), contact)
+    closest = closest_points(y, impacts.edge_edge)
+    weights = closest.weights
+    # touching primitives (as the CCD decides: separation <= 1e-9 of the largest coordinate) have
+    # the triangle's normal or e_A × e_B, not the (vanishing) separation direction
+    touching = closest.distance.detach() <= 1e-9 * y.detach().abs().amax((1, 2))
+    normal = torch.where(touching[:, None], _contact_normal(y, impacts.edge_edge), closest.normal)
     # the detector's values, the closest-point formulas' derivatives (the detector oriented its
     # normals toward the starting side; the formulas' normal points from B to A)
     orientation = torch.sign((impacts.normal * normal.detach()).sum(1, keepdim=True))
@@ -90,14 +84,12 @@ def impact_geometry(
     )
 
 
-def _contact_normal(y: torch.Tensor, *, edges: bool) -> torch.Tensor:
-    """Unit normal of touching primitives [N, 3]: e_A × e_B for rows (a0, a1, b0, b1), the
-    triangle's normal for rows (p, a, b, c)."""
-    if edges:
-        span = torch.linalg.cross(y[:, 1] - y[:, 0], y[:, 3] - y[:, 2])
-    else:
-        span = torch.linalg.cross(y[:, 2] - y[:, 1], y[:, 3] - y[:, 1])
-    return _unit(span)
+def _contact_normal(y: torch.Tensor, edge_edge_rows: torch.Tensor) -> torch.Tensor:
+    """Unit normal of touching primitives [N, 3]: e_A × e_B for edge–edge rows (a0, a1, b0, b1),
+    the triangle's normal for vertex–face rows (p, a, b, c)."""
+    edges = torch.linalg.cross(y[:, 1] - y[:, 0], y[:, 3] - y[:, 2])
+    face = torch.linalg.cross(y[:, 2] - y[:, 1], y[:, 3] - y[:, 1])
+    return _unit(torch.where(edge_edge_rows[:, None], edges, face))
 
 
 def _unit(v: torch.Tensor) -> torch.Tensor:

@@ -26,7 +26,7 @@ from scipy.sparse.csgraph import connected_components
 import torch
 
 from clothgrad.collision.detect import ImpactDetector, Impacts
-from clothgrad.collision.proximity import edge_edge, point_triangle
+from clothgrad.collision.proximity import closest_points
 from clothgrad.errors import SimulationError
 from clothgrad.response.constraints import ImpactGeometry, impact_geometry, zone_constraints
 from clothgrad.response.qp import DENSE_ENTRY_LIMIT, QPError, zone_qp
@@ -215,14 +215,14 @@ def _needing_constraints(
 
 def _touching_at_start(impacts: Impacts, start: torch.Tensor) -> torch.Tensor:
     """Impacts [K] whose primitives touch or cross at the start (distance <= 1e-9 of the largest
-    coordinate, the CCD's touching threshold)."""
-    x = start[impacts.vertices]
-    distance = torch.zeros(impacts.count, dtype=x.dtype, device=x.device)
-    for edges, closest in ((False, point_triangle), (True, edge_edge)):
-        rows = (impacts.edge_edge == edges).nonzero()[:, 0]
-        if rows.numel():
-            distance[rows] = closest(x[rows]).distance
-    return (impacts.time == 0) & (distance <= 1e-9 * x.abs().amax((1, 2)))
+    coordinate, the CCD's touching threshold); only impacts at t = 0 can."""
+    touching = torch.zeros(impacts.count, dtype=torch.bool, device=impacts.vertices.device)
+    rows = (impacts.time == 0).nonzero()[:, 0]
+    if rows.numel():
+        x = start[impacts.vertices[rows]]
+        distance = closest_points(x, impacts.edge_edge[rows]).distance
+        touching[rows] = distance <= 1e-9 * x.abs().amax((1, 2))
+    return touching
 
 
 def _satisfied(impacts: Impacts, z: torch.Tensor, obstacle1: torch.Tensor, thickness: float) -> torch.Tensor:
