@@ -63,6 +63,31 @@ def _kernels():
     # other elements and, when ``prefilter`` is 1, keep only the pairs that pass the CCD's
     # conservative prefilter on the float64 positions ``x0``, ``x1``.
 
+    @wp.func
+    def keep_vertex_face(
+        vertex: int, face: int, faces: wp.array2d(dtype=wp.int32), x0: wp.array(dtype=wp.vec3d),
+        x1: wp.array(dtype=wp.vec3d), thickness: wp.float64, prefilter: int, cloth_vertex_count: int,
+        capacity: int, count: wp.array(dtype=wp.int32), pairs: wp.array2d(dtype=wp.int32),
+    ):
+        # records (vertex, face) unless they share a vertex, both are on obstacles, or the
+        # prefilter proves they never come within the thickness
+        a = faces[face, 0]
+        b = faces[face, 1]
+        c = faces[face, 2]
+        if vertex == a or vertex == b or vertex == c:
+            return
+        if vertex >= cloth_vertex_count and a >= cloth_vertex_count:
+            return
+        if prefilter == 1:
+            start = wp.matrix_from_rows(x0[vertex], x0[a], x0[b], x0[c])
+            end = wp.matrix_from_rows(x1[vertex], x1[a], x1[b], x1[c])
+            if not may_hit(VERTEX_FACE, start, end, thickness):
+                return
+        slot = wp.atomic_add(count, 0, 1)
+        if slot < capacity:
+            pairs[slot, 0] = vertex
+            pairs[slot, 1] = face
+
     @wp.kernel(module="unique", enable_backward=False)
     def vertex_face_by_vertex(
         bvh: wp.uint64, queries: wp.array(dtype=wp.int32), lowers: wp.array(dtype=wp.vec3),
@@ -74,22 +99,7 @@ def _kernels():
         query = wp.bvh_query_aabb(bvh, lowers[vertex], uppers[vertex])
         face = int(0)
         while wp.bvh_query_next(query, face):
-            a = faces[face, 0]
-            b = faces[face, 1]
-            c = faces[face, 2]
-            if vertex == a or vertex == b or vertex == c:
-                continue
-            if vertex >= cloth_vertex_count and a >= cloth_vertex_count:
-                continue
-            if prefilter == 1:
-                start = wp.matrix_from_rows(x0[vertex], x0[a], x0[b], x0[c])
-                end = wp.matrix_from_rows(x1[vertex], x1[a], x1[b], x1[c])
-                if not may_hit(VERTEX_FACE, start, end, thickness):
-                    continue
-            slot = wp.atomic_add(count, 0, 1)
-            if slot < capacity:
-                pairs[slot, 0] = vertex
-                pairs[slot, 1] = face
+            keep_vertex_face(vertex, face, faces, x0, x1, thickness, prefilter, cloth_vertex_count, capacity, count, pairs)
 
     @wp.kernel(module="unique", enable_backward=False)
     def vertex_face_by_face(
@@ -100,25 +110,11 @@ def _kernels():
     ):
         # the vertices flagged in skip_vertex are queried by vertex_face_by_vertex instead
         face = queries[wp.tid()]
-        a = faces[face, 0]
-        b = faces[face, 1]
-        c = faces[face, 2]
         query = wp.bvh_query_aabb(bvh, lowers[face], uppers[face])
         vertex = int(0)
         while wp.bvh_query_next(query, vertex):
-            if skip_vertex[vertex] == 1 or vertex == a or vertex == b or vertex == c:
-                continue
-            if vertex >= cloth_vertex_count and a >= cloth_vertex_count:
-                continue
-            if prefilter == 1:
-                start = wp.matrix_from_rows(x0[vertex], x0[a], x0[b], x0[c])
-                end = wp.matrix_from_rows(x1[vertex], x1[a], x1[b], x1[c])
-                if not may_hit(VERTEX_FACE, start, end, thickness):
-                    continue
-            slot = wp.atomic_add(count, 0, 1)
-            if slot < capacity:
-                pairs[slot, 0] = vertex
-                pairs[slot, 1] = face
+            if skip_vertex[vertex] == 0:
+                keep_vertex_face(vertex, face, faces, x0, x1, thickness, prefilter, cloth_vertex_count, capacity, count, pairs)
 
     @wp.kernel(module="unique", enable_backward=False)
     def edge_edge_by_edge(
