@@ -166,14 +166,15 @@ def _run_resolution(resolution: int, steps: int, repeats: int, repulsion: bool) 
     scale = float(gradients["qr"].abs().max())
     difference = float((gradients["qr"] - gradients["kkt"]).abs().max()) / scale if scale > 0 else 0.0
     forward, backward = timings["qr"]
+    kkt_summary, qr_summary = _summary(kkt_sizes, kkt_times), _summary(qr_sizes, qr_times)
     case = {
         "resolution": resolution,
         "num_qps": len(recorded),
         "impacts": impacts,
-        "kkt": _summary(kkt_sizes, kkt_times),
-        "qr": _summary(qr_sizes, qr_times),
-        "speedup_size": _ratio(np.mean(kkt_sizes) if kkt_sizes else 0.0, np.mean(qr_sizes) if qr_sizes else 0.0),
-        "speedup_runtime": _ratio(np.mean(kkt_times) if kkt_times else 0.0, np.mean(qr_times) if qr_times else 0.0),
+        "kkt": kkt_summary,
+        "qr": qr_summary,
+        "speedup_size": _ratio(kkt_summary["matrix_size_mean"], qr_summary["matrix_size_mean"]),
+        "speedup_runtime": _ratio(kkt_summary["runtime_mean"], qr_summary["runtime_mean"]),
         "qp_gradient_difference": max(qp_differences, default=0.0),
         "gradient_difference": difference,
         "gradient_max": scale,
