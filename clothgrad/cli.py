@@ -60,6 +60,7 @@ def _build_parser() -> argparse.ArgumentParser:
     experiment = commands.add_parser("experiment", help="run one of the paper's experiments")
     experiments = experiment.add_subparsers(dest="experiment", required=True, metavar="EXPERIMENT")
     _add_experiment_ablation(experiments)
+    _add_experiment_fidelity(experiments)
     bench = commands.add_parser("bench", help="run a benchmark")
     benchmarks = bench.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
     _add_bench_physics(benchmarks)
@@ -226,6 +227,46 @@ def _run_experiment_ablation(args: argparse.Namespace) -> int:
         json_path=args.json, plot_path=plot, command=args.command_line,
     )
     print(format_table(result))
+    print(f"wrote {args.json} and {plot}")
+    return 0
+
+
+# ---------------------------------------------------------------------- experiment fidelity
+def _add_experiment_fidelity(experiments: argparse._SubParsersAction) -> None:
+    parser = experiments.add_parser(
+        "fidelity",
+        help="compare a scene's simulation with an observed trajectory (paper eq. 23 per frame)",
+        description="Simulate SCENE from the observed frame 0 and print the simulation error "
+        "(mean vertex distance / cloth size) of every frame, E(X) over all frames and the first "
+        "frame's mean and max distance; write JSON and a plot.",
+    )
+    parser.add_argument("--scene", required=True, help="a JSON scene file (or a built-in scene)")
+    parser.add_argument("--dialect", choices=("arcsim", "diffsim"), default="diffsim",
+                        help="the scene file's conventions (default: diffsim, the original simulator)")
+    parser.add_argument("--material", default=None, help="a built-in scene's material")
+    parser.add_argument("--observed-frames", type=Path, required=True, metavar="DIR",
+                        help="folder of 0000_00.obj, 0001_00.obj, ... in the scene's vertex order")
+    parser.add_argument("--frames", type=_positive_int, default=None, help="frames to compare (default: all)")
+    parser.add_argument("--cloth-size", type=float, default=None,
+                        help="L [m] (default: the larger side of the cloth's material space)")
+    parser.add_argument("--json", type=Path, default=Path("results/fidelity.json"), help="result file")
+    parser.add_argument("--plot", type=Path, default=None, help="plot file (default: the JSON path with .png)")
+    parser.set_defaults(run=_run_experiment_fidelity)
+
+
+def _run_experiment_fidelity(args: argparse.Namespace) -> int:
+    from clothgrad.experiments.fidelity import format_report, run_fidelity
+
+    plot = args.plot or args.json.with_suffix(".png")
+    try:
+        result = run_fidelity(
+            args.scene, args.observed_frames, dialect=args.dialect, frames=args.frames, cloth_size=args.cloth_size,
+            scene_options={} if args.material is None else {"material": args.material},
+            json_path=args.json, plot_path=plot, command=args.command_line,
+        )
+    except (ValueError, OSError) as error:
+        raise _InputError(str(error)) from None
+    print(format_report(result))
     print(f"wrote {args.json} and {plot}")
     return 0
 

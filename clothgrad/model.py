@@ -13,6 +13,7 @@ import torch
 
 from clothgrad.materials.lookup import fold_direction
 from clothgrad.collision.broadphase import PrimitiveSet
+from clothgrad.collision.closest_per_side import PrimitiveAdjacency
 from clothgrad.mesh import TriMesh, build_topology, mesh_edges, validate_mesh
 from clothgrad.scene.spec import HandleSpec, MaterialSpec, ObstacleSpec, Scene
 from clothgrad.solver.blocks import Scatter
@@ -107,7 +108,7 @@ class Model:
         hinge_rest_length: Material-space edge length [m], [H].
         hinge_rest_area: Material area of the two faces [m²], [H].
         hinge_rest_angle: Rest dihedral angle [rad], [H] (0: cloth is flat in material space).
-        hinge_row: Bending-table row coordinate (edge direction / 45°), [H].
+        hinge_row: Bending-table row coordinate (edge direction / 45°, folded into [0°, 90°]), [H].
         handle_nodes: Handled vertices, int64 [N]; ``handle_anchors`` their initial positions
             [m], [N, 3].
         pattern: Block pattern of the implicit matrix (faces, hinges, diagonal).
@@ -121,7 +122,9 @@ class Model:
         obstacle_faces: All obstacles' faces in obstacle vertex numbering, int64 [Fo, 3];
             ``obstacle_vertices(time)`` their positions [m], [Vo, 3].
         primitives: Faces and edges of cloth and obstacles in the combined numbering (cloth
-            vertices first, then obstacle vertices), for collision detection.
+            vertices first, then obstacle vertices), for collision detection;
+            ``proximity_adjacency`` their edge–face adjacency when the scene selects the closest
+            proximity pair per side (``None`` otherwise).
     """
 
     def __init__(self, scene: Scene, *, dtype: torch.dtype, device: torch.device):
@@ -150,10 +153,8 @@ class Model:
         np.add.at(vertex_area, mesh.faces.reshape(-1), np.repeat(face_area / 3.0, 3))
 
         hinge_length, hinge_angle = _hinge_material_geometry(mesh.faces, corners_uv, topology)
-        if scene.bending_lookup == "folded":
-            row = fold_direction(torch.from_numpy(hinge_angle)).numpy()
-        else:
-            row = np.clip(4.0 * hinge_angle / np.pi, 0.0, 2.0)
+        # DiffSim reads the row with reflection padding, which is the same folding
+        row = fold_direction(torch.from_numpy(hinge_angle)).numpy()
 
         as_float = lambda a: torch.as_tensor(np.array(a), dtype=dtype, device=device)  # noqa: E731
         as_index = lambda a, t: torch.as_tensor(np.array(a), dtype=t, device=device)  # noqa: E731
@@ -185,6 +186,12 @@ class Model:
             cloth_edge_count=topology.edge_count,
         )
         self._build_primitive_areas(face_area, vertex_area, topology)
+        self.proximity_adjacency = None
+        if scene.proximity_selection == "closest_per_side":
+            self.proximity_adjacency = PrimitiveAdjacency.build(
+                self.primitives.faces.cpu().numpy(), self.primitives.edges.cpu().numpy(), self.vertex_count,
+                self.face_count, topology.edge_count, device,
+            )
 
     def _build_primitive_areas(self, face_area: np.ndarray, vertex_area: np.ndarray, topology) -> None:
         """Cloth areas of every primitive in the combined numbering (obstacles: +inf), for the
@@ -219,6 +226,26 @@ class Model:
         )
         self._obstacle_groups = tuple(groups)
         self.obstacle_vertex_count = rest.shape[0]
+
+    def contact_areas(self, obstacle_positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """ARCSim's areas of every primitive for the repulsion stiffness, obstacles included:
+        cloth primitives their material areas, obstacle faces their world areas at
+        ``obstacle_positions`` [m], [Vo, 3], obstacle vertices and edges a third of their faces'.
+
+        Returns:
+            ``(vertex [N], face [F + Fo], edge [E + Eo])`` areas [m²], combined numbering.
+        """
+        faces = self.obstacle_faces
+        corners = obstacle_positions[faces]
+        obstacle_face = 0.5 * torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]).norm(dim=1)
+        obstacle_vertex = obstacle_face.new_zeros(self.obstacle_vertex_count).index_add_(
+            0, faces.reshape(-1), obstacle_face.repeat_interleave(3) / 3.0
+        )
+        face = torch.cat([self.primitive_face_area[: self.face_count], obstacle_face])
+        vertex = torch.cat([self.primitive_vertex_area[: self.vertex_count], obstacle_vertex])
+        adjacent = self.proximity_adjacency.edge_faces
+        edge = torch.where(adjacent >= 0, face[adjacent.clamp(min=0)], 0.0).sum(1) / 3.0
+        return vertex, face, edge
 
     def obstacle_vertices(self, time: float) -> torch.Tensor:
         """Obstacle vertex positions [m] at ``time`` [s], [Vo, 3] (scripted motions applied)."""

@@ -11,6 +11,7 @@ from typing import Callable, Literal, Union
 import torch
 from torch.utils.checkpoint import checkpoint
 
+from clothgrad.collision.closest_per_side import select_closest_per_side
 from clothgrad.collision.detect import ImpactDetector
 from clothgrad.collision.intersection import edge_face_crossings
 from clothgrad.errors import SimulationError
@@ -19,6 +20,7 @@ from clothgrad.response.impact_zones import ResponseSettings, resolve_impacts
 from clothgrad.model import Model
 from clothgrad.scene.spec import Scene
 from clothgrad.solver.implicit_euler import StepInputs, implicit_euler_step
+from clothgrad.solver.project_outside import project_outside
 from clothgrad.state import PARAM_SHAPES, Params, State
 from clothgrad.validation import check_tensor
 
@@ -258,11 +260,13 @@ class Simulator:
             count = min(segment, num_steps - done)
             run = _Segment(self, done, count, forces, handle_targets, obstacle_vertices, state.step)
             if checkpoint_every is None:
-                xs, v = run(state.x, state.v, *params.tensors())
+                xs, v, geometry_x = run(state.x, state.v, state.geometry_x, *params.tensors())
             else:
-                xs, v = checkpoint(run, state.x, state.v, *params.tensors(), use_reentrant=False)
+                xs, v, geometry_x = checkpoint(
+                    run, state.x, state.v, state.geometry_x, *params.tensors(), use_reentrant=False
+                )
             positions.extend(xs.unbind(0))
-            state = State(x=xs[-1], v=v, step=state.step + count)
+            state = State(x=xs[-1], v=v, step=state.step + count, geometry_x=geometry_x)
             done += count
         return torch.stack(positions)
 
@@ -284,28 +288,47 @@ class Simulator:
         else:
             obstacle_start, obstacle_end = obstacle_vertices.unbind(0)
         obstacle_velocity = (obstacle_end - obstacle_start) / self.dt
+        geometry_x = None
+        if self.scene.cached_geometry:
+            geometry_x = state.x if state.geometry_x is None else state.geometry_x
+        contacts = self._close_pairs(state.x, obstacle_start, geometry_x)
         inputs = StepInputs(
             dt=self.dt,
             forces=forces,
             handle_targets=handle_targets,
             handle_weights=self.model.handle_weights(n * self.dt),
-            contacts=self._close_pairs(state.x, obstacle_start),
+            contacts=contacts,
             obstacle_positions=obstacle_start,
             obstacle_velocities=obstacle_velocity,
             contact_gradients=self.contact_gradients == "full",
+            geometry_x=geometry_x,
         )
         clock = time.perf_counter()
         try:
             x, v = implicit_euler_step(self.model, state.x, state.v, params, inputs)
         except FloatingPointError as error:
             raise SimulationError(n, str(error)) from error
+        start = state.x
+        if self.scene.project_outside and contacts is not None and contacts.count:
+            mass = params.density * self.model.vertex_area
+            inverse_mass = torch.cat([1.0 / mass, mass.new_zeros(self.num_obstacle_vertices)])
+            shift = project_outside(
+                torch.cat([state.x, obstacle_start]), contacts, inverse_mass,
+                self.scene.magic.projection_thickness, self.num_vertices,
+            )
+            start, x = state.x + shift, x + shift
         record = {"physics_seconds": time.perf_counter() - clock}
         self._check_blow_up(n, x, v)
+        # the original refreshes its cached geometry after the solve, and again after a
+        # collision response that moved something
+        geometry_next = start
         if self._detector is not None:
-            x, v = self._respond(state, x, v, params, obstacle_start, obstacle_end, record)
+            x, v, moved = self._respond(state, start, x, v, params, obstacle_start, obstacle_end, record)
+            if moved:
+                geometry_next = x
         # keyed by step: a checkpointed segment recomputed in backward overwrites its records
         self._stats[n] = record
-        return State(x=x, v=v, step=n + 1)
+        return State(x=x, v=v, step=n + 1, geometry_x=geometry_next if self.scene.cached_geometry else None)
 
     def _check_start_is_intersection_free(self, action: str) -> None:
         """Impact zones keep a state intersection-free only if it starts so."""
@@ -322,27 +345,46 @@ class Simulator:
                 raise ValueError(message)
             warnings.warn(message, stacklevel=3)
 
-    def _close_pairs(self, x: torch.Tensor, obstacle_start: torch.Tensor) -> ContactPairs | None:
+    def _close_pairs(
+        self, x: torch.Tensor, obstacle_start: torch.Tensor, geometry_x: torch.Tensor | None
+    ) -> ContactPairs | None:
         """Pairs within the repulsion thickness at the start of the step (``None`` when the
-        scene disables proximity or collisions)."""
+        scene disables proximity or collisions); in the ``diffsim`` dialect only the closest
+        pair per primitive and side, with its geometry (``closest_per_side``)."""
         if self._detector is None or "proximity" in self.scene.disable:
             return None
         m = self.model
-        positions = torch.cat([x, obstacle_start]).detach()
-        vertices, edge_edge, pair = self._detector.close_pairs(positions, self.scene.magic.repulsion_thickness)
+        positions = torch.cat([x, obstacle_start])
+        vertices, edge_edge, pair = self._detector.close_pairs(positions.detach(), self.scene.magic.repulsion_thickness)
+        weights = normal = None
+        primitive_area = m.primitive_vertex_area, m.primitive_face_area, m.primitive_edge_area
+        if self.scene.proximity_selection == "closest_per_side":
+            cached = torch.cat([x if geometry_x is None else geometry_x, obstacle_start])
+            selected = select_closest_per_side(positions, cached, vertices, edge_edge, pair, m.proximity_adjacency)
+            vertices, edge_edge, pair = vertices[selected.rows], edge_edge[selected.rows], pair[selected.rows]
+            weights, normal = selected.weights, selected.normal
+            primitive_area = m.contact_areas(obstacle_start.detach())
+        vertex_area, face_area, edge_area = primitive_area
         vf, ee = pair[~edge_edge], pair[edge_edge]
         area = positions.new_zeros(pair.shape[0])
-        area[~edge_edge] = torch.minimum(m.primitive_vertex_area[vf[:, 0]], m.primitive_face_area[vf[:, 1]])
-        area[edge_edge] = torch.minimum(m.primitive_edge_area[ee[:, 0]], m.primitive_edge_area[ee[:, 1]])
+        area[~edge_edge] = torch.minimum(vertex_area[vf[:, 0]], face_area[vf[:, 1]])
+        area[edge_edge] = torch.minimum(edge_area[ee[:, 0]], edge_area[ee[:, 1]])
         self._last_close_pairs = int(pair.shape[0])
-        return ContactPairs(vertices=vertices, edge_edge=edge_edge, stiffness=self.scene.magic.collision_stiffness * area)
+        return ContactPairs(
+            vertices=vertices, edge_edge=edge_edge, stiffness=self.scene.magic.collision_stiffness * area,
+            weights=weights, normal=normal,
+        )
 
     def _respond(
-        self, state: State, x_tilde: torch.Tensor, v: torch.Tensor, params: Params,
+        self, state: State, start: torch.Tensor, x_tilde: torch.Tensor, v: torch.Tensor, params: Params,
         obstacle_start: torch.Tensor, obstacle_end: torch.Tensor, record: dict,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Impact zones: candidate positions → collision-free positions, velocities from them
-        (unchanged where no impact was found)."""
+    ) -> tuple[torch.Tensor, torch.Tensor, bool]:
+        """Impact zones: candidate positions → collision-free positions; velocities from the
+        start positions ``start`` (after any projection) where an impact was found.
+
+        Returns:
+            ``(x, v, moved)``: ``moved`` when impacts were resolved.
+        """
         mass = params.density * self.model.vertex_area
         x, stats = resolve_impacts(
             self._detector, state.x, x_tilde, obstacle_start, obstacle_end, mass, self._response, step=state.step,
@@ -353,8 +395,8 @@ class Simulator:
             detection_seconds=stats.detection_seconds, qp_seconds=stats.qp_seconds,
         )
         if stats.impacts == 0:
-            return x_tilde, v
-        return x, (x - state.x) / self.dt
+            return x_tilde, v, False
+        return x, (x - start) / self.dt, True
 
     def stats(self) -> dict[str, list]:
         """Per-step collision statistics of the steps since the last ``rollout`` began, one entry
@@ -432,9 +474,9 @@ class _Segment:
         self.sim, self.offset, self.count = sim, offset, count
         self.forces, self.targets, self.obstacles, self.start = forces, targets, obstacles, start
 
-    def __call__(self, x: torch.Tensor, v: torch.Tensor, *param_tensors: torch.Tensor):
+    def __call__(self, x: torch.Tensor, v: torch.Tensor, geometry_x: torch.Tensor | None, *param_tensors: torch.Tensor):
         params = Params.from_tensors(param_tensors)
-        state = State(x=x, v=v, step=self.start)
+        state = State(x=x, v=v, step=self.start, geometry_x=geometry_x)
         xs = []
         for k in range(self.offset, self.offset + self.count):
             if callable(self.forces):
@@ -452,4 +494,4 @@ class _Segment:
                 o = None if self.obstacles is None else self.obstacles[k : k + 2]
             state = self.sim._step(state, params, f, t, o)
             xs.append(state.x)
-        return torch.stack(xs), state.v
+        return torch.stack(xs), state.v, state.geometry_x

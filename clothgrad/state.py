@@ -17,11 +17,17 @@ class State:
         v: Vertex velocities [m/s], shape [V, 3].
         step: Number of steps taken since the initial state (time = step · dt); handle
             schedules and scripted motions are evaluated from it.
+        geometry_x: Positions [m], [V, 3], at which the ``diffsim`` dialect's cached
+            world-space data (face and vertex normals, dihedral angles of the bending lookup)
+            were last computed; the original refreshes them after each implicit solve (from the
+            step's start positions) and after a collision response that moved something.
+            ``None`` means ``x`` (a fresh state). Other dialects ignore it.
     """
 
     x: torch.Tensor
     v: torch.Tensor
     step: int = 0
+    geometry_x: torch.Tensor | None = None
 
 
 PARAM_SHAPES: dict[str, tuple[int, ...]] = {

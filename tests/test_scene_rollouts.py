@@ -18,7 +18,7 @@ WIND_TARGETS = sorted((DATA / "scenes" / "wind_targets").glob("*.json"))
 def test_wind_target_scene_runs_100_steps_in_diffsim_dialect(path):
     """Each ground-truth wind scene (DiffSim conventions) runs 100 steps and stays a hanging cloth."""
     sim = cg.Simulator(cg.load_scene(path, dialect="diffsim"))
-    assert sim.scene.stretching_lookup == "tabulated" and sim.scene.bending_lookup == "unfolded"
+    assert sim.scene.stretching_lookup == "tabulated" and sim.scene.bending_lookup == "signed"
     xs = sim.rollout(100)
     assert torch.isfinite(xs).all()
     corners = sim.handle_nodes

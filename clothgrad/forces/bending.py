@@ -10,6 +10,11 @@ orientation of θ; checked against autograd in the tests).
 Energy ``E = ke l² (θ − θ̄)² / (8 (A0 + A1))`` with ``l`` the rest length and ``A0 + A1`` the
 rest areas; force ``−∂E/∂x`` with ``ke`` held at the current curvature; Gauss–Newton block
 ``−ke l² / (4 (A0 + A1)) ∇θ ∇θᵀ``.
+
+The stiffness ``ke`` is read at curvature ``0.1 φ l / (A0 + A1)`` where ``φ`` is ``|θ|`` of the
+current positions (ARCSim) or, with ``signed_lookup``, the signed angle of the positions
+``lookup_x`` in the original DiffSim code's orientation: it measures the angle about
+``x0 − x1``, i.e. ``φ = −θ``, so a fold that bends one way reads column 0 of the table.
 """
 
 from functools import lru_cache
@@ -42,11 +47,23 @@ def _kernel(dtype: torch.dtype) -> ElementKernel:
         )
         return wp.max(value, scalar(0.0))
 
+    @wp.func
+    def dihedral_angle(x0: vec3, x1: vec3, x2: vec3, x3: vec3):
+        e = x1 - x0
+        na = wp.cross(e, x2 - x0)
+        nb = wp.cross(x3 - x0, e)
+        theta = scalar(0.0)
+        if wp.dot(na, na) > scalar(0.0) and wp.dot(nb, nb) > scalar(0.0):
+            ua = wp.normalize(na)
+            ub = wp.normalize(nb)
+            theta = wp.atan2(wp.dot(wp.cross(ua, ub), wp.normalize(e)), wp.dot(ua, ub))
+        return theta
+
     @wp.kernel(module="unique")
     def bending(
-        x: wp.array(dtype=vec3), hinges: wp.array2d(dtype=wp.int32), rest_length: wp.array(dtype=scalar),
-        rest_area: wp.array(dtype=scalar), rest_angle: wp.array(dtype=scalar), row: wp.array(dtype=scalar),
-        table: wp.array2d(dtype=scalar), signed_curvature: int,
+        x: wp.array(dtype=vec3), lookup_x: wp.array(dtype=vec3), hinges: wp.array2d(dtype=wp.int32),
+        rest_length: wp.array(dtype=scalar), rest_area: wp.array(dtype=scalar), rest_angle: wp.array(dtype=scalar),
+        row: wp.array(dtype=scalar), table: wp.array2d(dtype=scalar), signed_lookup: int,
         force: wp.array(dtype=vec3), jac: wp.array(dtype=mat33),
     ):
         h = wp.tid()
@@ -73,7 +90,11 @@ def _kernel(dtype: torch.dtype) -> ElementKernel:
             grads[1] = wp.dot(x2 - x0, ehat) * a + wp.dot(x3 - x0, ehat) * b
             grads[2] = -elen * a
             grads[3] = -elen * b
-        curvature = wp.where(signed_curvature != 0, theta, wp.abs(theta))
+        curvature = wp.abs(theta)
+        if signed_lookup != 0:
+            curvature = -dihedral_angle(
+                lookup_x[hinges[h, 0]], lookup_x[hinges[h, 1]], lookup_x[hinges[h, 2]], lookup_x[hinges[h, 3]]
+            )
         length = rest_length[h]
         area = rest_area[h]
         ke = stiffness(table, row[h], tenth * curvature * length / area)
@@ -83,7 +104,7 @@ def _kernel(dtype: torch.dtype) -> ElementKernel:
             for j in range(4):
                 jac[16 * h + 4 * i + j] = -c * wp.outer(grads[i], grads[j])
 
-    inputs = (Arg(vec3), Arg(wp.int32, 2), Arg(scalar), Arg(scalar), Arg(scalar), Arg(scalar), Arg(scalar, 2), None)
+    inputs = (Arg(vec3), Arg(vec3), Arg(wp.int32, 2), Arg(scalar), Arg(scalar), Arg(scalar), Arg(scalar), Arg(scalar, 2), None)
     return ElementKernel(bending, inputs, (Arg(vec3), Arg(mat33)))
 
 
@@ -96,7 +117,8 @@ def bending_forces(
     row: torch.Tensor,
     table: torch.Tensor,
     *,
-    signed_curvature: bool = False,
+    signed_lookup: bool = False,
+    lookup_x: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-hinge bending forces and Gauss–Newton blocks, differentiable in ``x`` and ``table``.
 
@@ -108,7 +130,9 @@ def bending_forces(
         rest_angle: Rest dihedral angles [rad], [H].
         row: Row coordinate of the bending table (edge direction / 45°), [H].
         table: Bending table [N·m], [3, 5].
-        signed_curvature: Look up the stiffness at the signed angle (DiffSim) instead of |θ|.
+        signed_lookup: Read the stiffness at the signed angle of ``lookup_x`` in DiffSim's
+            orientation (module docstring) instead of at |θ|.
+        lookup_x: Positions [m], [V, 3], whose angles the signed lookup reads (default ``x``).
 
     Returns:
         ``(force [H, 4, 3], jacobian [H, 4, 4, 3, 3])`` in N and N/m.
@@ -116,6 +140,7 @@ def bending_forces(
     count = hinges.shape[0]
     force, jac = element_kernel_apply(
         _kernel(x.dtype), count, [(4 * count, 3), (16 * count, 3, 3)],
-        x, hinges, rest_length, rest_area, rest_angle, row, table, int(signed_curvature),
+        x, x if lookup_x is None else lookup_x, hinges, rest_length, rest_area, rest_angle, row, table,
+        int(signed_lookup),
     )
     return force.view(count, 4, 3), jac.view(count, 4, 4, 3, 3)

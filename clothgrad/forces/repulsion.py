@@ -5,7 +5,8 @@ is ``k v³ / (6 δ_r)`` with ``v = δ_r − d`` and ``k = collision_stiffness ×
 the two primitives)``. With the closest-point weights ``w`` and normal ``n`` held fixed,
 ``d = n·Σ_k w_k x_k``, so the force on the pair's vertex k is ``f_k = k v² / (2 δ_r) w_k n`` and
 the matrix block ``∂f_k/∂x_l = −(k v / δ_r) w_k w_l n nᵀ``. The backward differentiates all of it
-(the closest points' dependence on x included).
+(the closest points' dependence on x included). Pairs may come with their geometry (weights and
+normal) already chosen, as the ``diffsim`` dialect's constraints do; ``d`` is then ``n·Σ_k w_k x_k``.
 """
 
 from __future__ import annotations
@@ -25,11 +26,16 @@ class ContactPairs:
         vertices: int64 [P, 4] (vertex–face: point, a, b, c; edge–edge: a0, a1, b0, b1).
         edge_edge: bool [P].
         stiffness: ``collision_stiffness × min area`` [N/m], [P].
+        weights: Fixed closest-point weights [P, 4], or ``None`` to take the closest points of
+            the primitives.
+        normal: Fixed unit normals [P, 3] (with ``weights``).
     """
 
     vertices: torch.Tensor
     edge_edge: torch.Tensor
     stiffness: torch.Tensor
+    weights: torch.Tensor | None = None
+    normal: torch.Tensor | None = None
 
     @property
     def count(self) -> int:
@@ -48,6 +54,16 @@ class Repulsion:
     magnitude: torch.Tensor
 
 
+def contact_geometry(positions: torch.Tensor, contacts: ContactPairs) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Weights [P, 4], unit normals [P, 3] and distances [P] [m] of the pairs at ``positions``
+    ([N, 3], combined numbering): their fixed geometry if they carry one, else their closest points."""
+    if contacts.weights is None:
+        closest = closest_points(positions[contacts.vertices], contacts.edge_edge)
+        return closest.weights, closest.normal, closest.distance
+    separation = (contacts.weights[:, :, None] * positions[contacts.vertices]).sum(1)
+    return contacts.weights, contacts.normal, (separation * contacts.normal).sum(1)
+
+
 def repulsion_forces(positions: torch.Tensor, contacts: ContactPairs, thickness: float) -> Repulsion:
     """Per-pair repulsion forces and matrix blocks.
 
@@ -56,8 +72,7 @@ def repulsion_forces(positions: torch.Tensor, contacts: ContactPairs, thickness:
         contacts: The close pairs.
         thickness: Repulsion thickness δ_r [m].
     """
-    closest = closest_points(positions[contacts.vertices], contacts.edge_edge)
-    weights, normal, distance = closest.weights, closest.normal, closest.distance
+    weights, normal, distance = contact_geometry(positions, contacts)
     depth = torch.clamp(thickness - distance, min=0.0)
     k = contacts.stiffness
     magnitude = k * depth**2 / (2 * thickness)

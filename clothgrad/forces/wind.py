@@ -3,7 +3,8 @@
 Per face with material area ``A`` and unit normal ``n``: ``v_rel = w − (v0 + v1 + v2)/3``,
 ``v_n = n·v_rel`` and ``f = ρ A |v_n| v_n n + c_d A (v_rel − v_n n)``, a third to each vertex.
 Its exact velocity Jacobian, ``∂f_a/∂v_b = −(2 ρ A |v_n| n nᵀ + c_d A (I − n nᵀ)) / 9``, enters
-the implicit matrix (DiffSim leaves it out: ``with_jacobian=False``).
+the implicit matrix (DiffSim leaves it out: ``with_jacobian=False``). Positions enter only
+through the normals (DiffSim reads its cached ones: pass ``State.geometry_x``).
 """
 
 from functools import lru_cache
@@ -68,7 +69,7 @@ def wind_forces(
     Differentiable in ``x``, ``v``, ``wind_velocity``, ``air_density`` and ``drag``.
 
     Args:
-        x: Vertex positions [m], [V, 3].
+        x: Vertex positions [m] that give the face normals, [V, 3].
         v: Vertex velocities [m/s], [V, 3].
         faces: Vertex indices, int32 [F, 3].
         area: Material-space face areas [m²], [F].

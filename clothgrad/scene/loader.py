@@ -107,7 +107,7 @@ def load_scene_file(
         path: The scene file.
         dialect: ``"arcsim"`` (material files as SI, exact lookups, wind Jacobian in the
             implicit matrix) or ``"diffsim"`` (the original differentiable simulator: files
-            scaled on load, tabulated stretching, unfolded bending, no wind Jacobian).
+            scaled on load and its model conventions: ``clothgrad.scene.loader.dialect_options``).
         **overrides: Replace values of the file: ``dt`` [s] (keeps ``frame_steps``; the frame
             time becomes ``dt × frame_steps``), ``frame_steps`` (keeps the frame time unless
             ``dt`` is given too), ``gravity`` [m/s², 3], ``wind_velocity`` [m/s, 3], ``material``
@@ -203,13 +203,15 @@ def build_material(
 
 
 def dialect_options(dialect: Dialect) -> dict[str, Any]:
-    """The ``Scene`` fields a dialect fixes: lookups and the wind Jacobian (DESIGN §2.1b)."""
+    """The ``Scene`` fields a dialect fixes (the conventions are listed in ``Scene``'s docs)."""
     _check_dialect(dialect)
     if dialect == "diffsim":
-        return {"dialect": dialect, "stretching_lookup": "tabulated",
-                "bending_lookup": "unfolded", "wind_jacobian": False}
+        return {"dialect": dialect, "stretching_lookup": "tabulated", "bending_lookup": "signed",
+                "wind_jacobian": False, "cached_geometry": True,
+                "proximity_selection": "closest_per_side", "project_outside": True}
     return {"dialect": dialect, "stretching_lookup": "direct", "bending_lookup": "folded",
-            "wind_jacobian": True}
+            "wind_jacobian": True, "cached_geometry": False, "proximity_selection": "all",
+            "project_outside": False}
 
 
 def transform_mesh(mesh: TriMesh, transform: Transform) -> TriMesh:

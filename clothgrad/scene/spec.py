@@ -16,7 +16,8 @@ from clothgrad.mesh.trimesh import TriMesh
 
 Dialect = Literal["arcsim", "diffsim"]
 StretchingLookup = Literal["direct", "tabulated"]
-BendingLookup = Literal["folded", "unfolded"]
+BendingLookup = Literal["folded", "signed"]
+ProximitySelection = Literal["all", "closest_per_side"]
 
 
 @dataclass(frozen=True)
@@ -180,8 +181,18 @@ class Scene:
         dialect: ``"arcsim"`` (multipliers literal) or ``"diffsim"`` (the original
             differentiable simulator's conventions, DESIGN §2.1b).
         stretching_lookup: ``"direct"`` (exact evaluation) or ``"tabulated"`` (30³ grid).
-        bending_lookup: ``"folded"`` (ARCSim, |θ|) or ``"unfolded"`` (DiffSim, signed θ).
+        bending_lookup: Curvature at which the bending stiffness is read: ``"folded"``
+            (ARCSim: |θ| of the current positions) or ``"signed"`` (DiffSim: the signed angle in
+            the original's orientation, so folds one way read column 0).
         wind_jacobian: Whether the wind's velocity Jacobian enters the implicit matrix.
+        cached_geometry: DiffSim: the wind's face normals, the bending lookup's angles and the
+            proximity sides are those of ``State.geometry_x`` (where the original last refreshed
+            its world-space data), not of the current positions.
+        proximity_selection: ``"all"`` (every pair within the repulsion thickness) or
+            ``"closest_per_side"`` (DiffSim: per vertex, edge and face and side only the closest
+            pair whose closest points are interior).
+        project_outside: DiffSim: after the implicit solve, vertices closer than the projection
+            thickness are moved out along the pair normals (detached) before ``x += h v``.
         name: Scene name or file, for messages.
     """
 
@@ -202,4 +213,7 @@ class Scene:
     stretching_lookup: StretchingLookup = "direct"
     bending_lookup: BendingLookup = "folded"
     wind_jacobian: bool = True
+    cached_geometry: bool = False
+    proximity_selection: ProximitySelection = "all"
+    project_outside: bool = False
     name: str = "<scene>"

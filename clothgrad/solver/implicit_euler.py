@@ -8,6 +8,7 @@ linear solve carry their own exact adjoints.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -40,6 +41,9 @@ class StepInputs:
         obstacle_velocities: Obstacle vertex velocities during the step [m/s], [Vo, 3].
         contact_gradients: Differentiate repulsion and friction (``False``: their forces and
             blocks are constants of the backward pass, the original code's cut).
+        geometry_x: Positions [m], [V, 3], whose face normals the wind and whose dihedral
+            angles the bending lookup read when the scene caches world-space geometry (the
+            ``diffsim`` dialect; ``State.geometry_x``); ``None``: the current positions.
     """
 
     dt: float
@@ -50,6 +54,7 @@ class StepInputs:
     obstacle_positions: torch.Tensor | None = None
     obstacle_velocities: torch.Tensor | None = None
     contact_gradients: bool = True
+    geometry_x: torch.Tensor | None = None
 
 
 def implicit_euler_step(
@@ -63,6 +68,7 @@ def implicit_euler_step(
     h = inputs.dt
     scene = model.scene
     cols = model.block_cols
+    geometry_x = x if inputs.geometry_x is None else inputs.geometry_x
 
     stretch_f, stretch_j = stretching_forces(
         x, model.face_indices_i32, model.face_weight_u, model.face_weight_v, model.face_area,
@@ -70,10 +76,10 @@ def implicit_euler_step(
     )
     bend_f, bend_j = bending_forces(
         x, model.hinge_indices, model.hinge_rest_length, model.hinge_rest_area, model.hinge_rest_angle,
-        model.hinge_row, params.bending, signed_curvature=scene.bending_lookup == "unfolded",
+        model.hinge_row, params.bending, signed_lookup=scene.bending_lookup == "signed", lookup_x=geometry_x,
     )
     wind_f, wind_j = wind_forces(
-        x, v, model.face_indices_i32, model.face_area, params.wind_velocity, params.wind_density,
+        geometry_x, v, model.face_indices_i32, model.face_area, params.wind_velocity, params.wind_density,
         params.wind_drag, with_jacobian=scene.wind_jacobian,
     )
 
@@ -118,6 +124,8 @@ def _add_contacts(model: Model, x, v, mass, inputs: StepInputs, force, jx_v, mat
     inverse_mass = torch.cat([1.0 / mass, mass.new_zeros(model.obstacle_vertex_count)])
     if not inputs.contact_gradients:
         positions, velocities, inverse_mass = positions.detach(), velocities.detach(), inverse_mass.detach()
+        if contacts.weights is not None:
+            contacts = dataclasses.replace(contacts, weights=contacts.weights.detach(), normal=contacts.normal.detach())
     repulsion = repulsion_forces(positions, contacts, scene.magic.repulsion_thickness)
     verts = contacts.vertices
     free = verts < model.vertex_count

@@ -52,8 +52,9 @@ def dihedral_angle(x, hinges):
     return torch.atan2((torch.linalg.cross(ua, ub) * ehat).sum(-1), (ua * ub).sum(-1))
 
 
-def bending_reference(x, hinges, rest_length, rest_area, rest_angle, row, table, signed=False):
-    """Per-hinge forces [H, 4, 3] and Gauss–Newton blocks [H, 4, 4, 3, 3] via autograd of θ."""
+def bending_reference(x, hinges, rest_length, rest_area, rest_angle, row, table, signed=False, lookup_x=None):
+    """Per-hinge forces [H, 4, 3] and Gauss–Newton blocks [H, 4, 4, 3, 3] via autograd of θ; the
+    signed lookup reads −θ of ``lookup_x`` (DiffSim's orientation)."""
     xr = x.detach().clone().requires_grad_(True)
     theta = dihedral_angle(xr, hinges)
     grads = []
@@ -62,7 +63,8 @@ def bending_reference(x, hinges, rest_length, rest_area, rest_angle, row, table,
         grads.append(g[hinges[i].long()])
     grad_theta = torch.stack(grads)  # [H, 4, 3]
     theta = theta.detach()
-    curvature = theta if signed else theta.abs()
+    lookup = x if lookup_x is None else lookup_x
+    curvature = -dihedral_angle(lookup, hinges) if signed else theta.abs()
     ke = bending_stiffness(table, row, 0.1 * curvature * rest_length / rest_area)
     c = ke * rest_length**2 / (4 * rest_area)
     force = -(c * (theta - rest_angle))[:, None, None] * grad_theta

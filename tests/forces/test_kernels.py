@@ -92,11 +92,13 @@ def bend_args(model):
 
 @pytest.mark.parametrize("signed", [False, True])
 def test_bending_against_autograd_of_dihedral_angle(model, signed):
-    """Bending forces and Gauss–Newton blocks match the reference built on autograd of θ."""
+    """Bending forces and Gauss–Newton blocks match the reference built on autograd of θ (the
+    signed lookup reads the angles of other positions, as DiffSim's cached geometry)."""
     x = deformed(model, 1.0, 0.02)
+    lookup_x = deformed(model, 1.0, 0.02, seed=5) if signed else None
     args = bend_args(model)
-    force, jac = bending_forces(x, *args, signed_curvature=signed)
-    ref_force, ref_jac = ref.bending_reference(x, *args, signed=signed)
+    force, jac = bending_forces(x, *args, signed_lookup=signed, lookup_x=lookup_x)
+    ref_force, ref_jac = ref.bending_reference(x, *args, signed=signed, lookup_x=lookup_x)
     torch.testing.assert_close(force, ref_force, rtol=1e-9, atol=1e-9 * ref_force.abs().max().item())
     torch.testing.assert_close(jac, ref_jac, rtol=1e-9, atol=1e-9 * ref_jac.abs().max().item())
     assert ref_force.abs().max() > 0

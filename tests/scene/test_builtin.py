@@ -59,7 +59,7 @@ def test_wind_diffsim_equals_the_original_target_file(target):
     np.testing.assert_array_equal(scene.handles[0].nodes, original.handles[0].nodes)
     assert scene.magic == original.magic and scene.dt == original.dt
     assert (scene.stretching_lookup, scene.bending_lookup, scene.wind_jacobian) == (
-        "tabulated", "unfolded", False)
+        "tabulated", "signed", False)
 
 
 @pytest.mark.parametrize("resolution, nodes", [(8, 81), (16, 289), (32, 1089), (64, 4225)])

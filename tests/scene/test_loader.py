@@ -125,14 +125,16 @@ def test_demo_wind_init_mat_is_the_same_physics_in_both_dialects(dialect):
 
 
 def test_dialect_sets_lookups_and_wind_jacobian(tmp_path):
-    """diffsim selects tabulated/unfolded/no wind Jacobian; arcsim direct/folded/Jacobian."""
+    """diffsim selects DiffSim's conventions (tabulated stretching, signed bending lookup, no wind
+    Jacobian, cached geometry, closest pair per side, project_outside); arcsim ARCSim's."""
     path = _write(tmp_path, _scene())
+    fields = ("stretching_lookup", "bending_lookup", "wind_jacobian", "cached_geometry", "proximity_selection",
+              "project_outside")
     diffsim = load_scene_file(path, dialect="diffsim")
-    assert (diffsim.stretching_lookup, diffsim.bending_lookup, diffsim.wind_jacobian) == (
-        "tabulated", "unfolded", False)
+    assert tuple(getattr(diffsim, f) for f in fields) == (
+        "tabulated", "signed", False, True, "closest_per_side", True)
     arcsim = load_scene_file(path)
-    assert (arcsim.stretching_lookup, arcsim.bending_lookup, arcsim.wind_jacobian) == (
-        "direct", "folded", True)
+    assert tuple(getattr(arcsim, f) for f in fields) == ("direct", "folded", True, False, "all", False)
     with pytest.raises(ValueError, match="dialect must be one of"):
         load_scene_file(path, dialect="ARCSim")
 
