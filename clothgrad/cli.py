@@ -61,6 +61,7 @@ def _build_parser() -> argparse.ArgumentParser:
     experiments = experiment.add_subparsers(dest="experiment", required=True, metavar="EXPERIMENT")
     _add_experiment_ablation(experiments)
     _add_experiment_fidelity(experiments)
+    _add_experiment_material(experiments)
     bench = commands.add_parser("bench", help="run a benchmark")
     benchmarks = bench.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
     _add_bench_physics(benchmarks)
@@ -268,6 +269,66 @@ def _run_experiment_fidelity(args: argparse.Namespace) -> int:
         raise _InputError(str(error)) from None
     print(format_report(result))
     print(f"wrote {args.json} and {plot}")
+    return 0
+
+
+# ---------------------------------------------------------------------- experiment material
+def _add_experiment_material(experiments: argparse._SubParsersAction) -> None:
+    from clothgrad.materials import FABRICS
+
+    parser = experiments.add_parser(
+        "material",
+        help="material estimation, paper Table 2 (ours vs finite-difference L-BFGS vs the physical baseline)",
+        description="Estimate density, stretching and bending of each fabric from the wind scene's "
+        "motion (simulated with the true fabric, or read from OBJ frames); print Table 2 beside the "
+        "paper's, write JSON and plots.",
+    )
+    parser.add_argument("--fabrics", nargs="+", choices=FABRICS, default=None,
+                        help="true fabrics (default: all 10; --quick: gray-interlock)")
+    parser.add_argument("--methods", nargs="+", choices=("ours", "lbfgs_fd", "baseline"),
+                        default=["ours", "lbfgs_fd", "baseline"])
+    parser.add_argument("--dialect", choices=("arcsim", "diffsim"), default="arcsim")
+    parser.add_argument("--observed-frames", type=Path, default=None, metavar="DIR",
+                        help="read observations from 0000_00.obj, 0001_00.obj, ... (or frame_0000.obj, ...) "
+                        "in DIR (one fabric) or DIR/<fabric>/")
+    parser.add_argument("--observed-stride", type=_positive_int, default=1, metavar="K",
+                        help="files per frame in DIR (2 for `clothgrad simulate wind` output: one file per step)")
+    parser.add_argument("--frames-input", type=_positive_int, default=None, help="input frames (default 25; --quick 3)")
+    parser.add_argument("--frames-eval", type=_positive_int, default=None, help="evaluated frames (default 50; --quick 6)")
+    parser.add_argument("--max-iterations", type=_positive_int, default=None,
+                        help="iterations per run, every method (default 100; --quick 6)")
+    parser.add_argument("--max-rollouts", type=_positive_int, default=None, help="simulations per run (default: no limit)")
+    parser.add_argument("--loss-threshold", type=float, default=None,
+                        help="add a frame to the horizon below this loss [m^2] (default 1e-5)")
+    parser.add_argument("--workers", type=_positive_int, default=None,
+                        help="run the (fabric, method) tasks on a local Ray instance with N CPUs")
+    parser.add_argument("--ray-address", default=None, metavar="ADDR", help="run them on this Ray cluster")
+    parser.add_argument("--quick", action="store_true", help="a short run: one fabric, 3 input frames, 6 iterations")
+    parser.add_argument("--json", type=Path, default=Path("results/material.json"), help="result file")
+    parser.add_argument("--plots", type=Path, default=None, metavar="DIR",
+                        help="plot folder (default: the JSON path without its suffix, + _plots)")
+    parser.set_defaults(run=_run_experiment_material)
+
+
+def _run_experiment_material(args: argparse.Namespace) -> int:
+    from clothgrad.experiments.material import EstimationSettings, format_table, run_material_experiment
+
+    quick = {"frames_input": 3, "frames_eval": 6, "max_iterations": 6} if args.quick else {}
+    given = {"frames_input": args.frames_input, "frames_eval": args.frames_eval, "max_iterations": args.max_iterations,
+             "max_rollouts": args.max_rollouts, "loss_threshold": args.loss_threshold}
+    fabrics = args.fabrics or (["gray-interlock"] if args.quick else None)
+    plots = args.plots or args.json.with_name(args.json.stem + "_plots")
+    try:
+        settings = EstimationSettings(**{**quick, **{k: v for k, v in given.items() if v is not None}})
+        result = run_material_experiment(
+            **({"fabrics": fabrics} if fabrics else {}), methods=args.methods, dialect=args.dialect, settings=settings,
+            observed_frames=args.observed_frames, observed_stride=args.observed_stride, workers=args.workers,
+            ray_address=args.ray_address, json_path=args.json, plots=plots, command=args.command_line,
+        )
+    except (ValueError, OSError) as error:
+        raise _InputError(str(error)) from None
+    print(format_table(result))
+    print(f"wrote {args.json} and {plots}/")
     return 0
 
 

@@ -1,8 +1,9 @@
 """Observed cloth trajectories: one OBJ file per frame, ``0000_00.obj, 0001_00.obj, …``.
 
 This is how ARCSim and the original differentiable simulator write their output (``NNNN_MM.obj``,
-frame ``NNNN`` of cloth ``MM``), how ``clothgrad simulate --format obj`` can be read back, and the
-form real captures can be given in: positions in the scene's vertex order, optionally with
+frame ``NNNN`` of cloth ``MM``) and the form real captures can be given in; the frames of
+``clothgrad simulate --format obj`` (``frame_0000.obj, frame_0001.obj, …``, one per step) are read
+back too: positions in the scene's vertex order, optionally with
 velocities (``nv`` lines; a frame without them has velocity zero, as the original writes a cloth
 at rest).
 """
@@ -19,7 +20,10 @@ import torch
 
 from clothgrad.mesh import read_obj
 
-_FRAME_NAME = re.compile(r"^(\d{4})_00\.obj$")
+_FRAME_NAMES = {
+    "NNNN_00.obj": (re.compile(r"^(\d{4})_00\.obj$"), "{:04d}_00.obj"),
+    "frame_NNNN.obj": (re.compile(r"^frame_(\d{4,})\.obj$"), "frame_{:0%dd}.obj"),
+}
 
 
 @dataclass
@@ -48,7 +52,7 @@ def read_observed_frames(
     frames: int | None = None,
     dtype: torch.dtype = torch.float64,
 ) -> ObservedTrajectory:
-    """Read frames ``0000_00.obj, 0001_00.obj, …`` from ``directory``.
+    """Read frames ``0000_00.obj, 0001_00.obj, …`` (or ``frame_0000.obj, …``) from ``directory``.
 
     Args:
         directory: The folder of frame files.
@@ -67,12 +71,21 @@ def read_observed_frames(
     folder = Path(directory)
     if not folder.is_dir():
         raise ValueError(f"observed frames: {folder} is not a folder")
-    numbers = sorted(int(m.group(1)) for name in os.listdir(folder) if (m := _FRAME_NAME.match(name)))
+    names = os.listdir(folder)
+    found = {kind: [m for name in names if (m := pattern.match(name))] for kind, (pattern, _) in _FRAME_NAMES.items()}
+    kinds = [kind for kind, matches in found.items() if matches]
+    if len(kinds) > 1:
+        raise ValueError(f"observed frames: {folder} mixes frame files named {' and '.join(kinds)}")
+    kind = kinds[0] if kinds else "NNNN_00.obj"
+    numbers = sorted(int(m.group(1)) for m in found[kind])
     count = frames if frames is not None else len(numbers)
     if count < 1:
-        raise ValueError(f"observed frames: no frame files NNNN_00.obj in {folder}")
+        raise ValueError(f"observed frames: no frame files NNNN_00.obj or frame_NNNN.obj in {folder}")
     present = set(numbers)
-    files = [folder / f"{k:04d}_00.obj" for k in range(count)]
+    template = _FRAME_NAMES[kind][1]
+    if kind == "frame_NNNN.obj":  # as many digits as the writer used (at least 4)
+        template = template % min(len(m.group(1)) for m in found[kind])
+    files = [folder / template.format(k) for k in range(count)]
     for k, path in enumerate(files):
         if k not in present:
             raise ValueError(f"observed frames: missing frame {path} (frames must be numbered 0000, 0001, … without gaps)")

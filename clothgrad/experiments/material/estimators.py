@@ -1,0 +1,289 @@
+"""The two optimizers of material estimation: ours (SGD with momentum on gradients through the
+simulator) and L-BFGS on central finite differences, with the same loss, horizon schedule and
+budget (DESIGN §4, paper §4.2).
+
+The loss of a horizon of ``h`` frames is the mean squared vertex distance [m²] between the
+simulated and the observed frames 1 … h, everything simulated from the observed start state.
+The horizon starts at one frame and grows by one whenever the loss falls below
+``loss_threshold``, or stops falling (less than ``plateau_decrease`` relative decrease over
+``plateau_iterations`` iterations), until it covers all input frames. The optimizers work on
+``θ`` of :class:`~clothgrad.experiments.material.parametrization.LogMaterial` and see the loss in
+units of ``loss_unit`` (a unit, not a change of the physics).
+
+Ours adapts its learning rate by the "bold driver" rule (Battiti 1989): ×``lr_increase`` after an
+iteration that lowered the loss, ×``lr_decrease`` (and the momentum forgotten) after one that
+raised it; a new horizon is a new loss, so no comparison is made across a horizon change. This
+replaces the paper's per-fabric tuning of the learning rate by one setting for all fabrics.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from clothgrad import Simulator
+from clothgrad.experiments.material.observations import Observation
+from clothgrad.experiments.material.parametrization import PARAMETER_COUNT, LogMaterial
+
+
+@dataclass(frozen=True)
+class EstimationSettings:
+    """Loss, horizon schedule, stop rules and budgets (the same for every method), and each
+    optimizer's own settings.
+
+    Attributes:
+        frames_input: Observed frames the estimation sees (1 … frames_input).
+        frames_eval: Frames of the simulation error (1 … frames_eval).
+        max_iterations: Optimizer iterations per run (the budget).
+        max_rollouts: Simulations per run (``None``: no limit); L-BFGS needs 2 · 40 + 1 per
+            loss evaluation.
+        loss_threshold: Add a frame to the horizon once its loss is below this [m²].
+        plateau_iterations, plateau_decrease: Add a frame also when the loss fell by less than
+            the fraction ``plateau_decrease`` over the last ``plateau_iterations`` iterations.
+        loss_tolerance: Stop once the loss over all input frames is below this [m²].
+        loss_unit: The optimizers minimize ``loss / loss_unit`` [m²].
+        learning_rate, momentum, lr_increase, lr_decrease: Ours: SGD with momentum, bold-driver
+            learning rate (in units of θ per loss unit).
+        lbfgs_learning_rate, lbfgs_history, lbfgs_line_search, fd_step: L-BFGS with a strong-Wolfe
+            line search of at most ``lbfgs_line_search`` further loss evaluations per iteration,
+            on central differences with step ``fd_step`` in θ (a relative step of the parameter).
+    """
+
+    frames_input: int = 25
+    frames_eval: int = 50
+    max_iterations: int = 100
+    max_rollouts: int | None = None
+    loss_threshold: float = 1e-5
+    plateau_iterations: int = 3
+    plateau_decrease: float = 0.05
+    loss_tolerance: float = 1e-9
+    loss_unit: float = 1e-4
+    learning_rate: float = 0.1
+    momentum: float = 0.9
+    lr_increase: float = 1.1
+    lr_decrease: float = 0.5
+    lbfgs_learning_rate: float = 1.0
+    lbfgs_history: int = 10
+    lbfgs_line_search: int = 5
+    fd_step: float = 1e-4
+
+    def __post_init__(self) -> None:
+        for name in ("frames_input", "frames_eval", "max_iterations", "plateau_iterations", "lbfgs_history",
+                     "lbfgs_line_search"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"EstimationSettings.{name} must be a positive int, got {value!r}")
+        if self.max_rollouts is not None and (not isinstance(self.max_rollouts, int) or self.max_rollouts < 1):
+            raise ValueError(f"EstimationSettings.max_rollouts must be a positive int or None, got {self.max_rollouts!r}")
+        for name in ("loss_threshold", "loss_tolerance", "loss_unit", "learning_rate", "lbfgs_learning_rate", "fd_step"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"EstimationSettings.{name} must be > 0, got {getattr(self, name)!r}")
+        if not 0 <= self.momentum < 1:
+            raise ValueError(f"EstimationSettings.momentum must be in [0, 1), got {self.momentum!r}")
+        if not 0 <= self.plateau_decrease < 1:
+            raise ValueError(f"EstimationSettings.plateau_decrease must be in [0, 1), got {self.plateau_decrease!r}")
+        if not (self.lr_increase >= 1 and 0 < self.lr_decrease <= 1):
+            raise ValueError("EstimationSettings: need lr_increase >= 1 and 0 < lr_decrease <= 1")
+
+
+@dataclass
+class EstimationRun:
+    """One optimization: its estimate and every iteration.
+
+    Attributes:
+        theta: The final ``θ`` [40].
+        history: One entry per iteration: ``iteration``, ``horizon`` (frames), ``loss`` [m²] at
+            the iteration's start point, ``density`` kg/m², ``stretching`` [6][4] N/m,
+            ``bending`` [3][5] N·m (that point's material), ``wall_s`` (cumulative, s),
+            ``rollouts`` and ``steps`` (cumulative simulations and simulated steps).
+        wall_s: Wall time of all iterations [s].
+        rollouts: Simulations run.
+        steps: Steps simulated, over all rollouts.
+        horizon_steps: Σ over iterations of the horizon's steps (the steps of one loss).
+        stop_reason: Why it stopped.
+    """
+
+    theta: torch.Tensor
+    history: list[dict[str, Any]] = field(default_factory=list)
+    wall_s: float = 0.0
+    rollouts: int = 0
+    steps: int = 0
+    horizon_steps: int = 0
+    stop_reason: str = ""
+
+
+class HorizonLoss:
+    """The loss of a horizon, by simulation from the observed start state.
+
+    Args:
+        sim: The estimation's simulator (scene with the initial guess).
+        observation: The observed trajectory.
+        material: The parametrization.
+    """
+
+    def __init__(self, sim: Simulator, observation: Observation, material: LogMaterial):
+        self.sim, self.observation, self.material = sim, observation, material
+        self.frame_steps = sim.scene.frame_steps
+        self.rollouts = 0
+        self.steps = 0
+
+    def __call__(self, theta: torch.Tensor, horizon: int) -> torch.Tensor:
+        """Mean squared vertex distance [m²] over frames 1 … ``horizon`` (differentiable in θ)."""
+        steps = horizon * self.frame_steps
+        xs = self.sim.rollout(steps, state=self.observation.start, params=self.material.params(theta))
+        self.rollouts += 1
+        self.steps += steps
+        simulated = xs[self.frame_steps :: self.frame_steps]
+        return (simulated - self.observation.positions[1 : horizon + 1]).square().sum(-1).mean()
+
+
+Progress = Callable[[dict[str, Any]], None]
+
+
+def estimate_sgd(loss: HorizonLoss, settings: EstimationSettings, progress: Progress | None = None) -> EstimationRun:
+    """Ours: SGD with momentum on the simulator's gradient, bold-driver learning rate.
+
+    An iteration whose loss is higher than the last accepted one's is rejected: ``θ`` goes back
+    to that point (whose gradient is kept), the learning rate is cut and the momentum forgotten.
+    The estimate is the last accepted point.
+    """
+    theta = loss.material.zeros().requires_grad_(True)
+    optimizer = torch.optim.SGD([theta], lr=settings.learning_rate, momentum=settings.momentum)
+    schedule = _Schedule(settings)
+    run = EstimationRun(theta=theta)
+    accepted: tuple[torch.Tensor, torch.Tensor, float] | None = None
+    clock = time.perf_counter()
+    while True:
+        horizon = schedule.horizon
+        optimizer.zero_grad()
+        value = loss(theta, horizon)
+        (value / settings.loss_unit).backward()
+        current = float(value.detach())
+        _record(run, loss, theta, horizon, current, clock)
+        if accepted is not None and current > accepted[2]:
+            with torch.no_grad():
+                theta.copy_(accepted[0])
+                theta.grad.copy_(accepted[1])
+            optimizer.state[theta].pop("momentum_buffer", None)
+            factor = settings.lr_decrease
+        else:
+            factor = settings.lr_increase if accepted is not None else 1.0
+            accepted = (theta.detach().clone(), theta.grad.detach().clone(), current)
+        for group in optimizer.param_groups:
+            group["lr"] *= factor
+        if progress is not None:
+            progress(run.history[-1])
+        if schedule.update(current, run, loss):
+            break
+        optimizer.step()
+        if schedule.horizon != horizon:
+            accepted = None  # a longer horizon is a new loss
+    run.theta = accepted[0] if accepted is not None else theta.detach().clone()
+    run.wall_s = time.perf_counter() - clock
+    return run
+
+
+def estimate_lbfgs_fd(loss: HorizonLoss, settings: EstimationSettings, progress: Progress | None = None) -> EstimationRun:
+    """L-BFGS (``torch.optim.LBFGS``, strong Wolfe) on central-difference gradients of the loss.
+
+    Each loss evaluation costs 2 · 40 + 1 simulations (no autograd); the L-BFGS memory starts
+    afresh with each new horizon (a new loss).
+    """
+    theta = loss.material.zeros()
+    schedule = _Schedule(settings)
+    run = EstimationRun(theta=theta)
+    clock = time.perf_counter()
+    horizon, optimizer = None, None
+    while True:
+        if schedule.horizon != horizon:
+            horizon = schedule.horizon
+            optimizer = torch.optim.LBFGS(
+                [theta], lr=settings.lbfgs_learning_rate, max_iter=1, max_eval=1 + settings.lbfgs_line_search,
+                history_size=settings.lbfgs_history,
+                line_search_fn="strong_wolfe", tolerance_grad=0.0, tolerance_change=0.0,  # the schedule decides when to stop
+            )
+        start = theta.detach().clone()
+        first: list[float] = []
+
+        def closure() -> torch.Tensor:
+            value, gradient = _central_differences(loss, theta.detach(), horizon, settings.fd_step)
+            theta.grad = gradient / settings.loss_unit
+            first.append(value)
+            return torch.tensor(value / settings.loss_unit, dtype=theta.dtype)
+
+        optimizer.step(closure)
+        _record(run, loss, start, horizon, first[0], clock)
+        if progress is not None:
+            progress(run.history[-1])
+        if schedule.update(first[0], run, loss):
+            break
+    run.theta = theta.detach().clone()
+    run.wall_s = time.perf_counter() - clock
+    return run
+
+
+def _central_differences(loss: HorizonLoss, theta: torch.Tensor, horizon: int, step: float) -> tuple[float, torch.Tensor]:
+    """The loss [m²] and its central-difference gradient [40] (2 · 40 + 1 simulations)."""
+    with torch.no_grad():
+        value = float(loss(theta, horizon))
+        gradient = torch.empty(PARAMETER_COUNT, dtype=theta.dtype)
+        for i in range(PARAMETER_COUNT):
+            offset = torch.zeros_like(theta)
+            offset[i] = step
+            gradient[i] = (float(loss(theta + offset, horizon)) - float(loss(theta - offset, horizon))) / (2 * step)
+    return value, gradient
+
+
+class _Schedule:
+    """The growing horizon and the stop rules, shared by both optimizers."""
+
+    def __init__(self, settings: EstimationSettings):
+        self.settings = settings
+        self.horizon = 1
+        self.losses: list[float] = []
+
+    def update(self, value: float, run: EstimationRun, loss: HorizonLoss) -> bool:
+        """Account for one iteration's loss [m²]; returns whether to stop (``run.stop_reason`` set)."""
+        s = self.settings
+        self.losses.append(value)
+        final = self.horizon == s.frames_input
+        if final and value < s.loss_tolerance:
+            run.stop_reason = f"loss below {s.loss_tolerance:g} m² on all input frames"
+        elif len(run.history) >= s.max_iterations:
+            run.stop_reason = f"{s.max_iterations} iterations"
+        elif s.max_rollouts is not None and loss.rollouts >= s.max_rollouts:
+            run.stop_reason = f"{s.max_rollouts} rollouts"
+        if run.stop_reason:
+            return True
+        window = self.losses[-s.plateau_iterations - 1 :]
+        plateau = len(window) > s.plateau_iterations and min(window[1:]) > (1 - s.plateau_decrease) * window[0]
+        if not final and (value < s.loss_threshold or plateau):
+            self.horizon += 1
+            self.losses = []
+        return False
+
+
+def _record(run: EstimationRun, loss: HorizonLoss, theta: torch.Tensor, horizon: int, value: float, clock: float) -> None:
+    material = loss.material.material(theta)
+    steps = horizon * loss.frame_steps
+    run.horizon_steps += steps
+    run.rollouts, run.steps = loss.rollouts, loss.steps
+    run.history.append({
+        "iteration": len(run.history),
+        "horizon": horizon,
+        "loss": value,
+        "density": float(material["density"]),
+        "stretching": material["stretching"].tolist(),
+        "bending": material["bending"].tolist(),
+        "wall_s": time.perf_counter() - clock,
+        "rollouts": loss.rollouts,
+        "steps": loss.steps,
+    })
+
+
+ESTIMATORS: dict[str, Callable[..., EstimationRun]] = {"ours": estimate_sgd, "lbfgs_fd": estimate_lbfgs_fd}
+"""The iterative methods by name."""

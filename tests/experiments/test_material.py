@@ -1,0 +1,189 @@
+"""Material estimation (paper §4.2): metrics by hand, the optimizers' gradients, short runs
+that must move toward the truth, observed frames from ``clothgrad simulate``, the command's
+input errors, and a Ray sweep that must equal the serial run bit for bit.
+
+Runs are ``--quick``-sized: horizons of a few frames of the 289-vertex wind scene.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+
+import pytest
+import torch
+
+import clothgrad as cg
+from clothgrad.cli import main
+from clothgrad.experiments.material import EstimationSettings, run_material_experiment
+from clothgrad.experiments.material.baseline import physical_estimate
+from clothgrad.experiments.material.estimators import HorizonLoss, _central_differences
+from clothgrad.experiments.material.metrics import parameter_errors, relative_error, trajectory_error
+from clothgrad.experiments.material.observations import simulate_observation
+from clothgrad.experiments.material.parametrization import LogMaterial
+from clothgrad.experiments.material.runs import INITIAL_GUESS, RunSpec, run_estimation
+
+QUICK = EstimationSettings(frames_input=3, frames_eval=4, max_iterations=5, loss_threshold=1e-3)
+"""A few seconds per run: the horizon grows every iteration (threshold 1e-3 m²) to 3 frames."""
+
+TIMING = ("wall_s", "runtime_per_step_per_iter", "runtime_per_simulated_step")
+
+
+def without_timings(value):
+    """A result with its wall-clock fields removed (everything else must be reproducible)."""
+    if isinstance(value, dict):
+        return {k: without_timings(v) for k, v in value.items() if k not in TIMING and k not in ("machine", "command", "workers")}
+    if isinstance(value, list):
+        return [without_timings(v) for v in value]
+    return value
+
+
+def test_parameter_errors_by_hand():
+    """Eq. 22 on hand-made tables: density, whole table, row 0, rows 1–5, bending."""
+    truth = {"density": torch.tensor(0.2), "stretching": torch.ones(6, 4), "bending": torch.full((3, 5), 2.0)}
+    stretching = torch.ones(6, 4)
+    stretching[0] = 3.0  # row 0 off by 2 in each of 4 entries
+    bending = truth["bending"].clone()
+    bending[1, 2] = 5.0  # one entry off by 3
+    errors = parameter_errors({"density": torch.tensor(0.25), "stretching": stretching, "bending": bending}, truth)
+    assert errors["density_error"] == pytest.approx(0.25)
+    assert errors["stretching_linear_error"] == pytest.approx(2.0)  # ‖(2, 2, 2, 2)‖ / ‖(1, 1, 1, 1)‖
+    assert errors["stretching_nonlinear_error"] == 0.0
+    assert errors["stretching_error"] == pytest.approx(4.0 / math.sqrt(24))
+    assert errors["bending_error"] == pytest.approx(3.0 / math.sqrt(15 * 4.0))
+    with pytest.raises(ValueError, match="shapes differ"):
+        relative_error(torch.ones(3), torch.ones(4))
+    with pytest.raises(ValueError, match="true value is zero"):
+        relative_error(torch.ones(2), torch.zeros(2))
+
+
+def test_trajectory_error_by_hand():
+    """Eq. 23: mean over frames 1…T and vertices of the distance, over L; frame 0 left out."""
+    observed = torch.zeros(3, 2, 3, dtype=torch.float64)
+    simulated = observed.clone()
+    simulated[0, 0] = 100.0  # frame 0 is the shared start: not counted
+    simulated[1, 0] = torch.tensor([3.0, 4.0, 0.0])  # 5 m
+    simulated[2, 1] = torch.tensor([0.0, 0.0, 1.0])  # 1 m
+    assert trajectory_error(simulated, observed, cloth_size=2.0) == pytest.approx((5 + 0 + 0 + 1) / (2 * 2 * 2.0))
+    with pytest.raises(ValueError, match="trajectories"):
+        trajectory_error(simulated[:1], observed[:1])
+
+
+def test_log_parametrization_starts_at_the_initial_guess_and_rejects_zero_entries():
+    """θ = 0 is the initial guess in SI; θ_i = log 2 doubles entry i only; a zero entry cannot be scaled."""
+    sim = cg.Simulator(cg.load_scene("wind", material=INITIAL_GUESS))
+    material = LogMaterial(sim.params)
+    assert torch.equal(material.params(material.zeros()).stretching, sim.params.stretching)
+    theta = material.zeros()
+    theta[1 + 4 * 2 + 3] = math.log(2.0)  # stretching[2, 3]
+    doubled = material.params(theta)
+    torch.testing.assert_close(doubled.stretching[2, 3], 2 * sim.params.stretching[2, 3])
+    assert torch.equal(doubled.density, sim.params.density) and torch.equal(doubled.bending, sim.params.bending)
+    params = sim.params
+    params.bending = params.bending.clone()
+    params.bending[0, 0] = 0.0
+    with pytest.raises(ValueError, match="zero entries \\[25\\]"):
+        LogMaterial(params)
+
+
+def test_finite_differences_match_the_simulators_gradient():
+    """The L-BFGS baseline's central differences and ours' autograd gradient agree (2 frames,
+    smooth motion; relative difference ≤ 1e-5 of the gradient's norm: step 1e-4 in θ)."""
+    observation = simulate_observation("tango-red-jet-set", "arcsim", 2)
+    sim = cg.Simulator(cg.load_scene("wind", material=INITIAL_GUESS))
+    loss = HorizonLoss(sim, observation, LogMaterial(sim.params))
+    theta = loss.material.zeros().requires_grad_(True)
+    value = loss(theta, 2)
+    value.backward()
+    fd_value, fd_gradient = _central_differences(loss, theta.detach(), 2, 1e-4)
+    assert fd_value == value.item()
+    assert loss.rollouts == 1 + 1 + 2 * 40
+    assert (fd_gradient - theta.grad).norm() <= 1e-5 * theta.grad.norm()
+
+
+def test_ours_lowers_the_loss_and_moves_the_density_toward_the_truth():
+    """A few SGD iterations: the loss of the horizon falls and the density error shrinks."""
+    settings = EstimationSettings(frames_input=6, frames_eval=6, max_iterations=8, loss_threshold=1.0)
+    result = run_estimation(RunSpec("tango-red-jet-set", "ours", "arcsim", settings))
+    losses = [entry["loss"] for entry in result["history"] if entry["horizon"] == 6]
+    assert min(losses[1:]) < losses[0]
+    initial = abs(result["history"][0]["density"] - result["truth"]["density"])
+    assert abs(result["estimate"]["density"] - result["truth"]["density"]) < 0.5 * initial
+    assert result["iterations"] == 8 and result["rollouts"] == 8
+    assert result["steps"] == 2 * sum(entry["horizon"] for entry in result["history"])
+
+
+def test_lbfgs_counts_its_rollouts_and_lowers_the_loss():
+    """Finite-difference L-BFGS: 81 simulations per loss evaluation, and a lower loss after a step."""
+    settings = EstimationSettings(frames_input=1, frames_eval=2, max_iterations=2)
+    result = run_estimation(RunSpec("tango-red-jet-set", "lbfgs_fd", "arcsim", settings))
+    assert result["rollouts"] % 81 == 0 and result["rollouts"] >= 2 * 81
+    assert result["history"][1]["loss"] < result["history"][0]["loss"]
+
+
+def test_baseline_is_isotropic_with_the_prior_bending():
+    """The physical estimate: a positive density, rows [t, 0, t, t] with t > 0, the prior's bending."""
+    observation = simulate_observation("gray-interlock", "arcsim", 5)
+    sim = cg.Simulator(cg.load_scene("wind", material=INITIAL_GUESS))
+    estimate = physical_estimate(sim, observation, sim.params, 5)
+    t = estimate["stretching"][0, 0]
+    assert estimate["density"] > 0 and t > 0
+    assert torch.equal(estimate["stretching"], t * torch.tensor([1.0, 0.0, 1.0, 1.0], dtype=t.dtype).expand(6, 4))
+    assert torch.equal(estimate["bending"], sim.params.bending)
+
+
+def test_observed_frames_written_by_clothgrad_simulate_give_the_simulated_result(tmp_path):
+    """`clothgrad simulate wind` frames (one file per step, 17 digits) read with stride 2 are the
+    built-in observation bit for bit, so the estimate is identical."""
+    assert main(["simulate", "wind", "--material", "navy-sparkle-sweat", "--steps", "8", "--out", str(tmp_path / "sim"),
+                 "--no-video"]) == 0
+    common = dict(fabrics=["navy-sparkle-sweat"], methods=["ours", "baseline"], settings=QUICK, progress=False)
+    read = run_material_experiment(observed_frames=tmp_path / "sim" / "frames", observed_stride=2, **common)
+    simulated = run_material_experiment(**common)
+    assert read["results"]["ours"]["navy-sparkle-sweat"]["observation"].endswith("frames")
+    for method in ("ours", "baseline"):
+        a, b = read["results"][method]["navy-sparkle-sweat"], simulated["results"][method]["navy-sparkle-sweat"]
+        assert without_timings({**a, "observation": None}) == without_timings({**b, "observation": None})
+
+
+def test_material_command_names_the_bad_observed_file(tmp_path, capsys):
+    """--observed-frames errors exit 2 and name the file: a missing frame, a wrong vertex count,
+    a NaN, and a folder mixing the two naming schemes."""
+    assert main(["simulate", "basket", "--steps", "4", "--out", str(tmp_path / "basket"), "--no-video"]) == 0
+    assert main(["simulate", "wind", "--steps", "4", "--out", str(tmp_path / "wind"), "--no-video"]) == 0
+    frames = tmp_path / "wind" / "frames"
+    args = ["experiment", "material", "--quick", "--methods", "baseline", "--fabrics", "gray-interlock",
+            "--observed-stride", "2", "--json", str(tmp_path / "r.json")]
+    short = args + ["--frames-eval", "2", "--frames-input", "2", "--observed-frames"]
+
+    def fails(argv, message):
+        with pytest.raises(SystemExit) as exit_info:
+            main(argv)
+        assert exit_info.value.code == 2
+        assert re.search(message, capsys.readouterr().err), message
+
+    fails(args + ["--observed-frames", str(frames)], "missing frame .*frame_0005.obj")  # --quick: 6 frames = 13 files
+    fails(short + [str(tmp_path / "basket" / "frames")], "frame_0000.obj: 81 vertices, the scene's cloth has 289")
+    bad = frames / "frame_0003.obj"
+    bad.write_text(bad.read_text().replace("\nv ", "\nv nan ", 1))
+    fails(short + [str(frames)], "frame_0003.obj:")
+    (frames / "0000_00.obj").write_text((frames / "frame_0000.obj").read_text())
+    fails(short + [str(frames)], "mixes frame files")
+
+
+def test_ray_sweep_equals_the_serial_run(tmp_path):
+    """Two fabrics × (ours, baseline), --quick, on a local two-worker Ray instance started and
+    stopped by the command: the same JSON as the serial run except wall-clock times."""
+    common = ["experiment", "material", "--fabrics", "gray-interlock", "tango-red-jet-set", "--methods", "ours", "baseline",
+              "--frames-input", "3", "--frames-eval", "4", "--max-iterations", "5", "--loss-threshold", "1e-3"]
+    assert main(common + ["--workers", "2", "--json", str(tmp_path / "ray.json")]) == 0
+    ray_result = json.loads((tmp_path / "ray.json").read_text())
+    serial = run_material_experiment(["gray-interlock", "tango-red-jet-set"], ["ours", "baseline"], settings=QUICK, progress=False)
+    serial = json.loads(json.dumps(serial))
+    assert ray_result["workers"] == 2 and set(ray_result["results"]["ours"]) == {"gray-interlock", "tango-red-jet-set"}
+    for key in ("results", "summary"):
+        assert without_timings(ray_result[key]) == without_timings(serial[key])
+    assert set(ray_result["summary"]["ours"]) >= {"density_error", "simulation_error", "runtime_per_step_per_iter"}
+    assert (tmp_path / "ray_plots" / "errors.png").is_file() and (tmp_path / "ray_plots" / "loss_curves.png").is_file()
+    assert (tmp_path / "ray_plots" / "strip_ours_gray-interlock.png").is_file()
