@@ -27,7 +27,7 @@ from clothgrad.experiments.material.runs import INITIAL_GUESS, RunSpec, run_esti
 QUICK = EstimationSettings(frames_input=3, frames_eval=4, max_iterations=5, loss_threshold=1e-3)
 """A few seconds per run: the horizon grows every iteration (threshold 1e-3 m²) to 3 frames."""
 
-TIMING = ("wall_s", "runtime_per_step_per_iter", "runtime_per_simulated_step")
+TIMING = ("wall_s", "runtime_per_step_per_iter", "runtime_per_simulated_step", "cpu_per_step_per_iter")
 
 
 def without_timings(value):

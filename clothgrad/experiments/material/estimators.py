@@ -101,6 +101,8 @@ class EstimationRun:
             ``bending`` [3][5] N·m (that point's material), ``wall_s`` (cumulative, s),
             ``rollouts`` and ``steps`` (cumulative simulations and simulated steps).
         wall_s: Wall time of all iterations [s].
+        cpu_s: CPU time of this process during them [s] (on a shared machine, what the run
+            itself cost: with one thread it is the wall time the run would take alone).
         rollouts: Simulations run.
         steps: Steps simulated, over all rollouts.
         horizon_steps: Σ over iterations of the horizon's steps (the steps of one loss).
@@ -110,6 +112,7 @@ class EstimationRun:
     theta: torch.Tensor
     history: list[dict[str, Any]] = field(default_factory=list)
     wall_s: float = 0.0
+    cpu_s: float = 0.0
     rollouts: int = 0
     steps: int = 0
     horizon_steps: int = 0
@@ -156,7 +159,7 @@ def estimate_sgd(loss: HorizonLoss, settings: EstimationSettings, progress: Prog
     schedule = _Schedule(settings)
     run = EstimationRun(theta=theta)
     accepted: tuple[torch.Tensor, torch.Tensor, float] | None = None
-    clock = time.perf_counter()
+    clock, cpu = time.perf_counter(), time.process_time()
     while True:
         horizon = schedule.horizon
         optimizer.zero_grad()
@@ -183,7 +186,7 @@ def estimate_sgd(loss: HorizonLoss, settings: EstimationSettings, progress: Prog
         if schedule.horizon != horizon:
             accepted = None  # a longer horizon is a new loss
     run.theta = accepted[0] if accepted is not None else theta.detach().clone()
-    run.wall_s = time.perf_counter() - clock
+    run.wall_s, run.cpu_s = time.perf_counter() - clock, time.process_time() - cpu
     return run
 
 
@@ -196,7 +199,7 @@ def estimate_lbfgs_fd(loss: HorizonLoss, settings: EstimationSettings, progress:
     theta = loss.material.zeros()
     schedule = _Schedule(settings)
     run = EstimationRun(theta=theta)
-    clock = time.perf_counter()
+    clock, cpu = time.perf_counter(), time.process_time()
     horizon, optimizer = None, None
     while True:
         if schedule.horizon != horizon:
@@ -222,7 +225,7 @@ def estimate_lbfgs_fd(loss: HorizonLoss, settings: EstimationSettings, progress:
         if schedule.update(first[0], run, loss):
             break
     run.theta = theta.detach().clone()
-    run.wall_s = time.perf_counter() - clock
+    run.wall_s, run.cpu_s = time.perf_counter() - clock, time.process_time() - cpu
     return run
 
 

@@ -19,7 +19,8 @@ from clothgrad.experiments.sweep import run_tasks
 from clothgrad.materials import FABRICS
 
 SUMMARY_METRICS: tuple[str, ...] = (
-    *PARAMETER_METRICS, "simulation_error", "runtime_per_step_per_iter", "runtime_per_simulated_step", "iterations",
+    *PARAMETER_METRICS, "simulation_error", "runtime_per_step_per_iter", "runtime_per_simulated_step", "cpu_per_step_per_iter",
+    "iterations",
     "rollouts",
 )
 """The metrics summarized as [mean, std] over fabrics (std: population, as ± in the paper)."""
@@ -169,11 +170,13 @@ def format_table(result: dict[str, Any]) -> str:
         "paper (Liang et al. 2019, Table 2):",
         format_columns(rows(result["paper"], ["baseline", "lbfgs_fd", "ours"]), _TABLE_COLUMNS),
         "",
-        "per run: density / linear stretching / simulation error [%], iterations, rollouts, s/step/iter, stop",
+        "per run: density / linear stretching / simulation error [%], iterations, rollouts, s/step/iter (wall, CPU), stop",
     ]
     for method in order:
         for fabric, r in result["results"][method].items():
             runtime = "-" if r["runtime_per_step_per_iter"] is None else f"{r['runtime_per_step_per_iter']:.4f}"
+            if r.get("cpu_per_step_per_iter") is not None:
+                runtime += f" {r['cpu_per_step_per_iter']:.4f}"
             lines.append(
                 f"  {method:8s} {fabric:20s} {100 * r['density_error']:7.3f} {100 * r['stretching_linear_error']:8.2f} "
                 f"{100 * r['simulation_error']:7.3f}  {r['iterations']:4d} {r['rollouts']:6d}  {runtime}  {r['stop_reason']}"
@@ -182,9 +185,11 @@ def format_table(result: dict[str, Any]) -> str:
 
 
 def _run_with_progress(spec: RunSpec) -> dict[str, Any]:
-    """A run with a progress bar of its iterations."""
+    """A run with a progress bar of its iterations (the baseline has none)."""
     from tqdm import tqdm
 
+    if spec.method == "baseline":
+        return run_estimation(spec)
     with tqdm(total=spec.settings.max_iterations, desc=f"{spec.method} {spec.fabric}", unit="iter", leave=False) as bar:
         def progress(entry: dict[str, Any]) -> None:
             bar.set_postfix(horizon=entry["horizon"], loss=f"{entry['loss']:.2e}", refresh=False)

@@ -16,6 +16,9 @@ from clothgrad.experiments.material.runs import INITIAL_GUESS, RunSpec, observe
 STRIP_FRAMES = 5
 """Panels of the observed-vs-estimated strips (first and last evaluated frame included)."""
 
+_ERROR_FLOOR = 1e-3
+"""Lowest error drawn in the bar plots [%] (log scale; smaller errors show at this height)."""
+
 _ERRORS = (
     ("density_error", "density"),
     ("stretching_linear_error", "linear stretching"),
@@ -71,9 +74,10 @@ def _error_bars(result: dict[str, Any], path: Path) -> Path:
     positions = np.arange(len(fabrics))
     for ax, (key, title) in zip(np.atleast_1d(axes), _ERRORS):
         for i, method in enumerate(methods):
-            values = [100 * result["results"][method][fabric][key] for fabric in fabrics]
+            values = [max(_ERROR_FLOOR, 100 * result["results"][method][fabric][key]) for fabric in fabrics]
             ax.bar(positions + (i - (len(methods) - 1) / 2) * width, values, width, label=method)
         ax.set_yscale("log")
+        ax.set_ylim(bottom=_ERROR_FLOOR)
         ax.set_ylabel(f"{title} [%]")
         ax.grid(axis="y", alpha=0.3)
     np.atleast_1d(axes)[0].legend(fontsize=7)
@@ -107,7 +111,7 @@ def _strip(result: dict[str, Any], run: dict[str, Any], path: Path) -> Path:
     rows = []
     for label, positions in (("observed", observed), ("estimated", estimated)):
         row_path = path.with_name(f"{path.stem}_{label}.png")
-        render_strip(row_path, positions[shown], sim.faces, count=len(shown), title=f"{label}: {run['fabric']} ({run['method']})")
+        render_strip(row_path, positions[shown], sim.faces, count=len(shown), title=f"{label}: {run['fabric']} ({run['method']}), frames {', '.join(map(str, shown))}")
         rows.append(plt.imread(row_path))
         row_path.unlink()
     width = min(row.shape[1] for row in rows)

@@ -63,7 +63,9 @@ def run_estimation(spec: RunSpec, progress: Progress | None = None) -> dict[str,
 
     Returns:
         ``{"fabric", "method", "dialect", the five parameter errors, "simulation_error",
-        "runtime_per_step_per_iter" (s; None for the baseline), "runtime_per_simulated_step",
+        "runtime_per_step_per_iter" (s: wall time of the iterations / Σ of their horizons' steps;
+        None for the baseline), "runtime_per_simulated_step" (wall time / all simulated steps),
+        "cpu_per_step_per_iter" (CPU time of the process / Σ of the horizons' steps),
         "iterations", "rollouts", "steps", "wall_s", "stop_reason", "estimate": {density,
         stretching, bending}, "truth": {...}, "history": [...], "frame_error": [F]}``.
     """
@@ -99,6 +101,7 @@ def _run(spec: RunSpec, progress: Progress | None) -> dict[str, Any]:
         "simulation_error": trajectory_error(simulated, observed, CLOTH_SIZE),
         "runtime_per_step_per_iter": run.wall_s / run.horizon_steps if run else None,
         "runtime_per_simulated_step": run.wall_s / run.steps if run else None,
+        "cpu_per_step_per_iter": run.cpu_s / run.horizon_steps if run else None,
         "iterations": len(run.history) if run else 0,
         "rollouts": run.rollouts if run else 0,
         "steps": run.steps if run else 0,
