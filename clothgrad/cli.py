@@ -208,8 +208,12 @@ def _add_experiment_ablation(experiments: argparse._SubParsersAction) -> None:
     parser.add_argument("--repeats", type=_positive_int, default=3, help="timings per QP and mode; the fastest counts")
     parser.add_argument(
         "--repulsion", action=argparse.BooleanOptionalAction, default=True,
-        help="keep the scene's proximity repulsion (--no-repulsion: every contact is an impact, "
-        "which gives zones as large as the paper's)",
+        help="keep the scene's proximity repulsion (--no-repulsion: every contact is an impact)",
+    )
+    parser.add_argument(
+        "--dialect", choices=("diffsim", "arcsim"), default="diffsim",
+        help="diffsim (default): the paper's run, demo_collision.json as the original loaded it "
+        "(1000x stretching, 1e-4x bending); arcsim: the same fabric in SI units",
     )
     parser.add_argument("--quick", action="store_true", help="a seconds-long run: resolution 8, one timing")
     parser.add_argument("--json", type=Path, default=Path("results/ablation.json"), help="result file")
@@ -224,7 +228,7 @@ def _run_experiment_ablation(args: argparse.Namespace) -> int:
     plot = args.plot or args.json.with_suffix(".png")
     result = run_ablation(
         tuple(resolutions), steps=args.steps, repeats=1 if args.quick else args.repeats, repulsion=args.repulsion,
-        json_path=args.json, plot_path=plot, command=args.command_line,
+        dialect=args.dialect, json_path=args.json, plot_path=plot, command=args.command_line,
     )
     print(format_table(result))
     print(f"wrote {args.json} and {plot}")

@@ -71,13 +71,15 @@ def test_bench_collisions_reports_impacts_and_time_shares(tmp_path: Path):
 
 
 def test_experiment_ablation_quick_writes_table_json_and_plot(tmp_path: Path, capsys):
-    """``experiment ablation --quick`` prints the table beside the paper's and writes the
-    documented JSON fields and a plot; both backward modes agree."""
+    """``experiment ablation --quick`` runs the paper's setting (the diffsim dialect) by default,
+    prints the table beside the paper's and writes the documented JSON fields and a plot; both
+    backward modes agree."""
     path = tmp_path / "ablation.json"
     assert main(["experiment", "ablation", "--quick", "--json", str(path)]) == 0
     out = capsys.readouterr().out
-    assert "paper (Liang et al. 2019, Table 1)" in out and "8x8" in out
+    assert "paper (Liang et al. 2019, Table 1)" in out and "8x8" in out and "diffsim dialect" in out
     result = json.loads(path.read_text())
+    assert result["dialect"] == "diffsim"
     (case,) = result["cases"]
     assert case["resolution"] == 8 and case["num_qps"] >= 1
     for mode in ("kkt", "qr"):
@@ -86,6 +88,7 @@ def test_experiment_ablation_quick_writes_table_json_and_plot(tmp_path: Path, ca
     assert case["kkt"]["matrix_size_mean"] > case["qr"]["matrix_size_mean"]
     assert case["speedup_size"] > 1 and case["speedup_runtime"] > 0
     assert case["qp_gradient_difference"] < 1e-8 and case["gradient_difference"] < 1e-8
+    assert case["rank_deficient_qps"] >= 0 and case["qp_multiplier_split_difference"] >= 0
     assert path.with_suffix(".png").stat().st_size > 0
 
 

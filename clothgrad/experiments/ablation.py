@@ -12,6 +12,15 @@ constraints (qr). The two modes' results are compared on every QP, and the whole
 once per mode to compare the gradients of the loss with respect to the start positions (at 64²
 that gradient is ill-conditioned already without collisions, max/median entry ~1e7, so round-off
 differences of the QPs show up amplified there).
+
+Per QP the gradients with respect to the target x̃ and the weights W are unique and must agree.
+Those with respect to the individual rows of G and h are unique only when the active constraints
+are linearly independent. The large crumpled zones are not: in one measured 32² step a zone had
+1073 active impacts of rank 1009 (48 of them repeating another row exactly). There the
+multipliers along the dependent rows can be split in many ways; the QR method moves the dependent
+multipliers onto an independent subset (paper §3.4.2), the dense KKT solve takes another split, so
+per-row G, h gradients differ (2.7e-2 relative at 32²) while every combination the rows enter the
+loss through — the gradient of the loss — agrees to round-off. Both are reported separately.
 """
 
 from __future__ import annotations
@@ -55,6 +64,7 @@ def run_ablation(
     steps: int = 1,
     repeats: int = 3,
     repulsion: bool = True,
+    dialect: str = "diffsim",
     json_path: str | os.PathLike | None = None,
     plot_path: str | os.PathLike | None = None,
     command: str | None = None,
@@ -67,7 +77,10 @@ def run_ablation(
         repeats: Timings per QP and mode; the fastest counts (the others are disturbed by the
             machine, not by the method).
         repulsion: Keep the scene's proximity repulsion and friction. Without them every
-            contact is an impact, which gives the large zones of the paper's measurements.
+            contact is an impact.
+        dialect: ``"diffsim"`` (default: the paper's experiment, ``demo_collision.json`` as the
+            original loaded it — 1000× stretching, 1e-4× bending — with its conventions) or
+            ``"arcsim"`` (the same fabric in SI units).
         json_path: Where to write the JSON result.
         plot_path: Where to write the PNG plot (runtime against matrix size, both modes).
         command: The command line to record (default: ``sys.argv``).
@@ -75,7 +88,8 @@ def run_ablation(
     Returns:
         ``{"cases": [{resolution, num_qps, kkt: {matrix_size_mean, matrix_size_std,
         runtime_mean, runtime_std}, qr: {...}, speedup_size, speedup_runtime,
-        qp_gradient_difference, gradient_difference, gradient_max, gradient_median, forward_s,
+        qp_gradient_difference, rank_deficient_qps, qp_multiplier_split_difference,
+        gradient_difference, gradient_max, gradient_median, forward_s,
         backward_s, kkt_backward_s, impacts}, ...], "paper", "steps",
         "repeats", "machine", "versions", "command"}``; runtimes in seconds per QP backward.
     """
@@ -85,7 +99,7 @@ def run_ablation(
         raise ValueError(f"repeats must be a positive int, got {repeats!r}")
     cases, samples = [], {}
     for resolution in resolutions:
-        case, recorded_sizes = _run_resolution(resolution, steps, repeats, repulsion)
+        case, recorded_sizes = _run_resolution(resolution, steps, repeats, repulsion, dialect)
         cases.append(case)
         samples[resolution] = recorded_sizes
     result = {
@@ -94,6 +108,7 @@ def run_ablation(
         "steps": steps,
         "repeats": repeats,
         "repulsion": repulsion,
+        "dialect": dialect,
         "machine": machine_info(),
         "versions": library_versions(),
         "command": " ".join(sys.argv) if command is None else command,
@@ -121,21 +136,25 @@ def format_table(result: dict[str, Any]) -> str:
         })
     paper = [{"resolution": f"{r}x{r}", "num_qps": "-", **{k: v for k, v in row.items()}} for r, row in PAPER_TABLE_1.items()]
     contact = "with repulsion" if result["repulsion"] else "without repulsion (every contact an impact)"
-    lines = [f"clothgrad (this machine; {result['steps']} step(s), {contact}):", format_columns(ours, _COLUMNS), "", "paper (Liang et al. 2019, Table 1):",
+    lines = [f"clothgrad (this machine; {result['dialect']} dialect; {result['steps']} step(s), {contact}):", format_columns(ours, _COLUMNS), "", "paper (Liang et al. 2019, Table 1):",
              format_columns(paper, _COLUMNS)]
     for case in result["cases"]:
         lines.append(
             f"{case['resolution']}x{case['resolution']}: {case['impacts']} impacts; forward {case['forward_s']:.2f} s, "
             f"backward {case['backward_s']:.2f} s (qr) / {case['kkt_backward_s']:.2f} s (kkt); "
-            f"per QP the two modes' gradients differ by at most {case['qp_gradient_difference']:.1e} (relative); "
+            f"per QP the two modes' unique gradients differ by at most {case['qp_gradient_difference']:.1e} (relative); "
+            f"{case['rank_deficient_qps']} QPs have dependent active constraints, whose per-row G, h gradients "
+            f"depend on the multipliers' split (differ by {case['qp_multiplier_split_difference']:.1e}); "
             f"∂L/∂x0 by {case['gradient_difference']:.1e} of its largest entry ({case['gradient_max']:.2g}; "
             f"median {case['gradient_median']:.2g})"
         )
     return "\n".join(lines)
 
 
-def _run_resolution(resolution: int, steps: int, repeats: int, repulsion: bool) -> tuple[dict[str, Any], dict[str, list]]:
-    scene = load_scene("pyramid", resolution=resolution)
+def _run_resolution(
+    resolution: int, steps: int, repeats: int, repulsion: bool, dialect: str
+) -> tuple[dict[str, Any], dict[str, list]]:
+    scene = load_scene("pyramid", resolution=resolution, dialect=dialect)
     if not repulsion:
         scene = dataclasses.replace(scene, disable=scene.disable | {"proximity"})
     gradients, timings = {}, {}
@@ -154,7 +173,8 @@ def _run_resolution(resolution: int, steps: int, repeats: int, repulsion: bool) 
         gradients[mode] = x0.grad
         if mode == "qr":
             recorded, impacts = calls, sum(sim.stats()["impacts"])
-    kkt_sizes, qr_sizes, kkt_times, qr_times, qp_differences = [], [], [], [], []
+    kkt_sizes, qr_sizes, kkt_times, qr_times = [], [], [], []
+    unique_differences, split_differences = [], []
     for call in recorded:
         kkt, kkt_time = _timed(ADJOINTS["kkt"], call, repeats)
         qr, qr_time = _timed(ADJOINTS["qr"], call, repeats)
@@ -162,7 +182,11 @@ def _run_resolution(resolution: int, steps: int, repeats: int, repulsion: bool) 
         qr_sizes.append(qr.system_size)
         kkt_times.append(kkt_time)
         qr_times.append(qr_time)
-        qp_differences.append(_relative_difference(qr, kkt))
+        independent = qr.system_size == int(call.sol.active.sum())
+        unique = ("x_tilde", "w_diag", "G", "h") if independent else ("x_tilde", "w_diag")
+        unique_differences.append(_relative_difference(qr, kkt, unique))
+        if not independent:
+            split_differences.append(_relative_difference(qr, kkt, ("G", "h")))
     scale = float(gradients["qr"].abs().max())
     difference = float((gradients["qr"] - gradients["kkt"]).abs().max()) / scale if scale > 0 else 0.0
     forward, backward = timings["qr"]
@@ -175,7 +199,9 @@ def _run_resolution(resolution: int, steps: int, repeats: int, repulsion: bool) 
         "qr": qr_summary,
         "speedup_size": _ratio(kkt_summary["matrix_size_mean"], qr_summary["matrix_size_mean"]),
         "speedup_runtime": _ratio(kkt_summary["runtime_mean"], qr_summary["runtime_mean"]),
-        "qp_gradient_difference": max(qp_differences, default=0.0),
+        "qp_gradient_difference": max(unique_differences, default=0.0),
+        "rank_deficient_qps": len(split_differences),
+        "qp_multiplier_split_difference": max(split_differences, default=0.0),
         "gradient_difference": difference,
         "gradient_max": scale,
         "gradient_median": float(gradients["qr"].abs().median()),
@@ -195,15 +221,15 @@ def _timed(backward, call: RecordedBackward, repeats: int):
     return result, best
 
 
-def _relative_difference(a, b) -> float:
-    """Largest relative difference of two backward results' x̃, G, h and w gradients."""
-    worst = 0.0
-    for name in ("x_tilde", "G", "h", "w_diag"):
-        x, y = getattr(a, name), getattr(b, name)
-        scale = max(float(np.abs(x).max(initial=0.0)), float(np.abs(y).max(initial=0.0)))
-        if scale > 0:
-            worst = max(worst, float(np.abs(x - y).max()) / scale)
-    return worst
+def _relative_difference(a, b, names: tuple[str, ...]) -> float:
+    """Largest difference of two backward results' gradients ``names`` (of x̃, G, h, w_diag),
+    relative to the largest entry of any of the four in either result (entries that vanish in
+    exact arithmetic carry only round-off)."""
+    fields = ("x_tilde", "G", "h", "w_diag")
+    scale = max(float(np.abs(getattr(r, name)).max(initial=0.0)) for r in (a, b) for name in fields)
+    if scale == 0:
+        return 0.0
+    return max(float(np.abs(getattr(a, name) - getattr(b, name)).max(initial=0.0)) for name in names) / scale
 
 
 def _summary(sizes: list[int], times: list[float]) -> dict[str, float]:

@@ -203,7 +203,41 @@ def build_material(
 
 
 def dialect_options(dialect: Dialect) -> dict[str, Any]:
-    """The ``Scene`` fields a dialect fixes (the conventions are listed in ``Scene``'s docs)."""
+    """The ``Scene`` fields a dialect fixes.
+
+    ``"arcsim"`` is ARCSim's model in SI units: exact stretching lookup, bending stiffness at
+    |θ|, the wind's velocity Jacobian in the implicit matrix, every close pair repelled.
+
+    ``"diffsim"`` is the original differentiable simulator (DiffSim, Liang et al. 2019) as its
+    code ran; with these conventions the wind scene reproduces that code's own trajectories to
+    their print precision (4e-7 m) until the first impact (``clothgrad experiment fidelity``):
+
+    - material files are scaled on load, stretching ×1e3 and bending ×1e-4, before the scene's
+      multipliers and ``thicken`` (``build_material``);
+    - stretching coefficients come from a 30³ table over Green strain, read trilinearly;
+    - the bending stiffness is read at the signed dihedral angle measured about ``x0 − x1``
+      (folds one way read column 0), in the table row of the edge's material direction folded
+      into [0°, 90°] (DiffSim's lookup pads by reflection, which folds as ARCSim does);
+    - the wind has no velocity Jacobian in the implicit matrix;
+    - the wind's face normals, the bending lookup's angles and the proximity sides come from
+      cached world-space data that the original refreshes after each implicit solve (from the
+      step's start positions) and after a collision response that moved something, i.e. they
+      lag the positions by a step (``State.geometry_x``);
+    - proximity: per cloth vertex, edge and face and per side only the closest pair whose
+      closest points are interior is kept (``clothgrad.collision.closest_per_side``; pairs whose
+      unnormalized normal has ``|n|² < 1e-6`` m⁴ are skipped, which removes every vertex–face
+      pair of cloth with triangles under 5e-4 m²), a pair kept by both its primitives counts
+      twice, and obstacle primitives enter the stiffness with their world areas;
+    - after the implicit solve, ``project_outside`` moves vertices closer than the projection
+      thickness out along the pair normals (detached) before ``x += h v``.
+
+    Not reproduced: the same degeneracy test in DiffSim's impact detection (it would switch off
+    collisions of triangles under 5e-4 m², every triangle of the 32² and 64² pyramids, while the
+    paper's Table 1 reports impact zones there); the impact zones themselves (the original adds
+    only non-conflicting impacts per pass, detects exact crossings and solves each zone by an
+    augmented Lagrangian to ~1e-6; ours detects at a tenth of the thickness and solves exactly),
+    so after an impact the trajectories agree to ~1e-4 of the cloth size, not to print precision.
+    """
     _check_dialect(dialect)
     if dialect == "diffsim":
         return {"dialect": dialect, "stretching_lookup": "tabulated", "bending_lookup": "signed",
