@@ -20,7 +20,7 @@ from clothgrad.model import Model
 from clothgrad.scene.spec import Scene
 from clothgrad.solver.implicit_euler import StepInputs, implicit_euler_step
 from clothgrad.state import PARAM_SHAPES, Params, State
-from clothgrad.validation import check_tensor
+from clothgrad.validation import check_geometry, check_tensor
 
 ForceSchedule = Union[torch.Tensor, Callable[[int, State], torch.Tensor], None]
 TargetSchedule = Union[torch.Tensor, Callable[[int], torch.Tensor], None]
@@ -92,6 +92,7 @@ class Simulator:
         )
         self._stats: dict[int, dict] = {}
         self._last_close_pairs = 0
+        self._check_geometry(f"scene {scene.name}: the initial positions", self.model.initial_x)
         if self._detector is not None:
             self._check_start_is_intersection_free(initial_intersections)
 
@@ -390,6 +391,13 @@ class Simulator:
         shape = (self.num_vertices, 3)
         check_tensor("state.x", state.x, shape, dtype=self.dtype, device=self.device)
         check_tensor("state.v", state.v, shape, dtype=self.dtype, device=self.device)
+        self._check_geometry("state.x", state.x)
+
+    def _check_geometry(self, name: str, positions: torch.Tensor) -> None:
+        """Degenerate faces, a collapsed cloth and (with collisions) coincident vertices are
+        rejected before a step runs (the contact solvers have no answer for them)."""
+        m = self.model
+        check_geometry(name, positions, m.face_indices, m.face_area, coincident_vertices=self._detector is not None)
 
     def _checked_params(self, params: Params | None) -> Params:
         if params is None:

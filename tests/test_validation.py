@@ -138,3 +138,66 @@ def test_unknown_material_and_scene():
         cg.load_scene("wind", material="silk")
     with pytest.raises(ValueError, match="wind"):
         cg.load_scene("no-such-scene")
+
+
+def _collapsed_states(sim: cg.Simulator) -> dict[str, cg.State]:
+    """Degenerate states of the wind cloth: every vertex at one point, all on one line, one face
+    with two coincident corners, and two far-apart vertices moved onto each other."""
+    start = sim.initial_state()
+    x = start.x
+    line = torch.linspace(0.0, 1.0, x.shape[0], dtype=F64)[:, None] * torch.tensor([1.0, 0.5, -0.2], dtype=F64)
+    corner = x.clone()
+    a, b = sim.faces[0, :2].tolist()
+    corner[b] = corner[a]
+    apart = x.clone()
+    apart[-1] = apart[0]
+    states = {"point": torch.zeros_like(x) + torch.tensor([0.1, 0.2, 0.3], dtype=F64), "line": line,
+              "face": corner, "vertices": apart}
+    return {name: cg.State(x=value, v=start.v) for name, value in states.items()}
+
+
+@pytest.mark.parametrize(
+    ("case", "message"),
+    [("point", r"collapsed: all vertices lie at one point"), ("line", r"collapsed: all vertices lie on one line"),
+     ("face", r"2 degenerate faces \(zero area"), ("vertices", r"1 pairs of coincident vertices")],
+)
+def test_degenerate_state_is_rejected_before_any_step(monkeypatch, case, message):
+    """A degenerate state passed to rollout or step raises ValueError before a step runs (the
+    collapsed wind state used to run for over 17 minutes inside the zone QPs)."""
+    sim = cg.Simulator(cg.load_scene("wind"))
+    state = _collapsed_states(sim)[case]
+
+    def no_step(*args, **kwargs):
+        raise AssertionError("a step ran on a degenerate state")
+
+    monkeypatch.setattr(sim, "_step", no_step)
+    with pytest.raises(ValueError, match=r"state\.x .*" + message):
+        sim.rollout(2, state=state)
+    with pytest.raises(ValueError, match=message):
+        sim.step(state)
+
+
+def test_degenerate_scene_is_rejected_and_crumpled_cloth_is_not():
+    """A scene whose cloth has coincident vertices (two sheets in the same place) is rejected
+    when collisions are simulated and accepted without them; the crumpled 64 × 64 pyramid
+    cloth (triangles at 3e-7 of their rest area) and a sliver at 1e-8 pass the check."""
+    sheet = grid_mesh(2, 2, width=0.2, height=0.2)
+    uv, face_uv = sheet.material_coordinates()
+    double = TriMesh(
+        vertices=np.concatenate([sheet.vertices, sheet.vertices]), faces=np.concatenate([sheet.faces, sheet.faces + 9]),
+        uv=np.concatenate([uv, uv]), face_uv=np.concatenate([face_uv, face_uv + uv.shape[0]]), name="two-sheets",
+    )
+    with pytest.raises(ValueError, match=r"scene two-sheets: the initial positions has 9 pairs of coincident"):
+        cg.Simulator(scene_with_mesh(double, name="two-sheets"))
+    cg.Simulator(scene_with_mesh(double, disable=frozenset({"collision"})))
+
+    from clothgrad.validation import check_geometry
+
+    crumpled = cg.load_scene("pyramid", resolution=64).cloths[0].mesh
+    uv, face_uv = crumpled.material_coordinates()
+    d = uv[face_uv[:, 1:]] - uv[face_uv[:, :1]]
+    rest = torch.as_tensor(0.5 * np.abs(d[:, 0, 0] * d[:, 1, 1] - d[:, 0, 1] * d[:, 1, 0]))
+    faces = torch.as_tensor(crumpled.faces)
+    check_geometry("pyramid64", torch.as_tensor(crumpled.vertices), faces, rest, coincident_vertices=True)
+    sliver = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0.5, 1e-8, 0]], dtype=F64)
+    check_geometry("sliver", sliver, torch.tensor([[0, 1, 2]]), torch.tensor([0.5], dtype=F64), coincident_vertices=True)
