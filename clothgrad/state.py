@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from dataclasses import dataclass
 
 import torch
@@ -22,6 +23,13 @@ class State:
     x: torch.Tensor
     v: torch.Tensor
     step: int = 0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.step, bool) or not isinstance(self.step, numbers.Integral):
+            raise TypeError(f"State.step must be an int (steps since the initial state), got {self.step!r}")
+        if self.step < 0:
+            raise ValueError(f"State.step must be >= 0 (steps since the initial state), got {self.step}")
+        self.step = int(self.step)
 
 
 PARAM_SHAPES: dict[str, tuple[int, ...]] = {

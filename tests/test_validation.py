@@ -201,3 +201,14 @@ def test_degenerate_scene_is_rejected_and_crumpled_cloth_is_not():
     check_geometry("pyramid64", torch.as_tensor(crumpled.vertices), faces, rest, coincident_vertices=True)
     sliver = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0.5, 1e-8, 0]], dtype=F64)
     check_geometry("sliver", sliver, torch.tensor([[0, 1, 2]]), torch.tensor([0.5], dtype=F64), coincident_vertices=True)
+
+
+def test_state_step_must_be_a_non_negative_int():
+    """``State(step=-1)`` and a non-integer step are rejected where the state is made."""
+    x = torch.zeros(3, 3, dtype=F64)
+    with pytest.raises(ValueError, match=r"State.step must be >= 0.*-1"):
+        cg.State(x=x, v=x, step=-1)
+    for bad in (1.0, True, "2"):
+        with pytest.raises(TypeError, match="State.step must be an int"):
+            cg.State(x=x, v=x, step=bad)
+    assert cg.State(x=x, v=x, step=np.int64(3)).step == 3

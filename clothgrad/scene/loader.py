@@ -133,7 +133,7 @@ def load_scene_file(
     _check_override_names(overrides, OVERRIDES)
     material = overrides.pop("material", None)
     material_override = None if material is None else load_material(material)
-    data = read_jsonc(path)
+    data = _read_scene_json(path)
     try:
         scene = _parse_scene(data, path.parent, dialect, material_override, name=str(path))
     except FileNotFoundError as error:
@@ -141,6 +141,21 @@ def load_scene_file(
     except ValueError as error:
         raise ValueError(f"{path}: {error}") from error
     return apply_overrides(scene, overrides)
+
+
+def _read_scene_json(path: Path) -> Any:
+    """The parsed scene file; an empty, binary or non-JSON file (an OBJ mesh, say) is named as such."""
+    expected = "a scene file is a JSON object with 'frame_time' and 'cloths' (docs/scenes.md)"
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a text file; {expected}") from None
+    if not text.strip():
+        raise ValueError(f"{path}: the file is empty; {expected}")
+    try:
+        return read_jsonc(path)
+    except ValueError as error:
+        raise ValueError(f"{path}: {error.__cause__ or error} (not valid JSON; {expected})") from error
 
 
 def build_material(

@@ -353,3 +353,20 @@ def test_load_scene_accepts_a_path_with_dialect(tmp_path):
     assert scene.dialect == "diffsim"
     with pytest.raises(FileNotFoundError):
         load_scene(str(tmp_path / "absent.json"))
+
+
+def test_empty_binary_and_non_json_files_say_a_scene_is_json(tmp_path):
+    """An empty file, a binary file and an OBJ mesh given as a scene name the file and say that
+    a scene file is JSON (not just "Expecting value: line 1 column 1")."""
+    empty = tmp_path / "empty.json"
+    empty.write_text("")
+    obj = tmp_path / "flag.obj"
+    obj.write_text((DATA_DIR / "meshes" / "big_flag.obj").read_text())
+    binary = tmp_path / "noise.json"
+    binary.write_bytes(bytes(range(128, 256)))
+    for path, fragment in ((empty, "the file is empty"), (obj, "line 1 column 1 (char 0) (not valid JSON"),
+                           (binary, "not a text file")):
+        with pytest.raises(ValueError) as info:
+            load_scene(str(path))
+        assert str(path) in str(info.value) and fragment in str(info.value)
+        assert "a scene file is a JSON object" in str(info.value)
