@@ -3,26 +3,49 @@
 Liang, Lin, Koltun, "Differentiable Cloth Simulation for Inverse Problems" (NeurIPS 2019), with
 exact gradients through the implicit solve and through collision handling (repulsion, friction,
 impact-zone QPs with their contact geometry).
+
+The public names load on first use (PEP 562), so ``import clothgrad`` and the command line
+start without importing PyTorch and Warp until something needs them.
 """
 
-from clothgrad.errors import SimulationError
-from clothgrad.gradients import GradientReport, gradcheck
-from clothgrad.response.impact_zones import CollisionResolutionError
-from clothgrad.scene import Scene, load_scene, scene_names
-from clothgrad.simulator import Simulator
-from clothgrad.state import Params, State
+from __future__ import annotations
 
-__all__ = [
-    "CollisionResolutionError",
-    "GradientReport",
-    "Params",
-    "Scene",
-    "SimulationError",
-    "Simulator",
-    "State",
-    "gradcheck",
-    "load_scene",
-    "scene_names",
-]
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from clothgrad.errors import SimulationError
+    from clothgrad.gradients import GradientReport, gradcheck
+    from clothgrad.response.impact_zones import CollisionResolutionError
+    from clothgrad.scene import Scene, load_scene, scene_names
+    from clothgrad.simulator import Simulator
+    from clothgrad.state import Params, State
+
+_SOURCES = {
+    "CollisionResolutionError": "clothgrad.response.impact_zones",
+    "GradientReport": "clothgrad.gradients",
+    "Params": "clothgrad.state",
+    "Scene": "clothgrad.scene",
+    "SimulationError": "clothgrad.errors",
+    "Simulator": "clothgrad.simulator",
+    "State": "clothgrad.state",
+    "gradcheck": "clothgrad.gradients",
+    "load_scene": "clothgrad.scene",
+    "scene_names": "clothgrad.scene",
+}
+
+__all__ = sorted(_SOURCES)
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _SOURCES:
+        raise AttributeError(f"module 'clothgrad' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_SOURCES[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

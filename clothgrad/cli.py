@@ -15,14 +15,20 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import torch
+# torch, Warp and the simulator load inside the commands that use them: `--help` and input
+# errors come back without them
+from clothgrad.errors import SimulationError
+from clothgrad.scene import load_scene, scene_names
 
-from clothgrad import Scene, SimulationError, Simulator, load_scene, scene_names
+if TYPE_CHECKING:
+    import torch
+
+    from clothgrad import Scene, Simulator
 
 _MAX_DEFAULT_STEPS = 200
 _STEPS_WITHOUT_END_TIME = 50
-_MAX_VIDEO_FPS = 50.0
 
 
 class _InputError(Exception):
@@ -97,9 +103,12 @@ def _add_simulate(commands: argparse._SubParsersAction) -> None:
 
 
 def _run_simulate(args: argparse.Namespace) -> int:
+    scene = _load_scene(args)
+    import torch
+
+    from clothgrad import Simulator
     from clothgrad.viz import render_strip, render_video, write_frames
 
-    scene = _load_scene(args)
     try:
         sim = Simulator(
             scene,
@@ -118,17 +127,24 @@ def _run_simulate(args: argparse.Namespace) -> int:
     wall_time_s = time.perf_counter() - start
 
     faces = sim.faces
+    saved = _saved_steps(steps, scene.frame_steps)
+    frames = positions[saved]
     # all obstacles as one mesh, posed at every saved step (scripted motion)
-    obstacles = [(sim.obstacle_trajectory(steps), sim.obstacle_faces)] if sim.num_obstacle_vertices else []
-    mesh = sim.model.mesh if args.format == "obj" else None
-    write_frames(out / "frames", positions, faces, fmt=args.format, mesh=mesh)
-    render_strip(
-        out / "strip.png", positions, faces, obstacles=obstacles, title=scene.name, dt=sim.dt
+    obstacles = (
+        [(sim.obstacle_trajectory(steps)[saved], sim.obstacle_faces)] if sim.num_obstacle_vertices else []
     )
+    mesh = sim.model.mesh if args.format == "obj" else None
+    write_frames(out / "frames", frames, faces, fmt=args.format, mesh=mesh)
+    times = [k * sim.dt for k in saved]
+    render_strip(out / "strip.png", frames, faces, obstacles=obstacles, title=scene.name, times=times)
     if not args.no_video:
-        fps = min(_MAX_VIDEO_FPS, 1.0 / sim.dt)
-        render_video(out / "video.mp4", positions, faces, fps=fps, obstacles=obstacles, dt=sim.dt)
+        # one video frame per saved frame (the last one too, if steps is not a multiple of
+        # frame_steps): real time plays at 1 / frame_time
+        render_video(
+            out / "video.mp4", frames, faces, fps=1.0 / scene.frame_time, obstacles=obstacles, times=times
+        )
     summary = _summary(scene, sim, positions, steps, wall_time_s)
+    summary.update(frame_time=scene.frame_time, saved_steps=saved)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     print(f"{scene.name}: {steps} steps in {wall_time_s:.2f} s; wrote {out}")
     return 0
@@ -151,6 +167,13 @@ def _load_scene(args: argparse.Namespace) -> Scene:
         raise _InputError(message) from error
 
 
+def _saved_steps(steps: int, frame_steps: int) -> list[int]:
+    """The steps written as frames: every ``frame_steps``-th (the scene's frame time, as ARCSim
+    saves them) and the last."""
+    saved = list(range(0, steps + 1, frame_steps))
+    return saved if saved[-1] == steps else saved + [steps]
+
+
 def _default_steps(scene: Scene) -> int:
     """The scene's duration in steps, capped; a fixed count for scenes without an end."""
     if scene.end_time == float("inf"):
@@ -160,6 +183,7 @@ def _default_steps(scene: Scene) -> int:
 
 def _simulate(sim: Simulator, steps: int) -> torch.Tensor:
     """Positions [m], [steps + 1, V, 3], stepping with a progress bar (no autograd graph)."""
+    import torch
     from tqdm import tqdm
 
     state = sim.initial_state()
@@ -251,6 +275,8 @@ def _add_bench_physics(benchmarks: argparse._SubParsersAction) -> None:
 
 
 def _run_bench_physics(args: argparse.Namespace) -> int:
+    import torch
+
     from clothgrad.benchmarks import format_table, run_physics_benchmark
 
     result = run_physics_benchmark(

@@ -1,24 +1,40 @@
 """Tests of the command line (clothgrad.cli), run in-process."""
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
+import imageio.v2 as imageio
 import pytest
 
 from clothgrad.cli import main
 
 
 def test_simulate_writes_frames_strip_and_summary(tmp_path: Path):
-    """``simulate drop --steps 3`` writes 4 frames, the strip and a summary of 3 steps."""
+    """``simulate drop --steps 3`` (2 steps per frame) writes the frames of steps 0, 2 and 3,
+    the strip and a summary of 3 steps."""
     out = tmp_path / "drop"
     assert main(["simulate", "drop", "--steps", "3", "--out", str(out), "--no-video"]) == 0
     frames = sorted(p.name for p in (out / "frames").iterdir())
-    assert frames == [f"frame_{k:04d}.obj" for k in range(4)]
+    assert frames == [f"frame_{k:04d}.obj" for k in range(3)]
     assert (out / "strip.png").stat().st_size > 0
     assert not (out / "video.mp4").exists()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["steps"] == 3 and summary["vertices"] == 289 and summary["scene"] == "drop"
+    assert summary["saved_steps"] == [0, 2, 3] and summary["frame_time"] == 0.04
     assert len(summary["final_bounding_box"]["min"]) == 3
+
+
+def test_video_plays_in_real_time(tmp_path: Path):
+    """The video has one frame per frame time of the scene and plays at 1 / frame time
+    (basket: 0.04 s, 4 steps per frame: 25 fps, not one frame per step at 50 fps)."""
+    out = tmp_path / "basket"
+    assert main(["simulate", "basket", "--steps", "8", "--out", str(out)]) == 0
+    with imageio.get_reader(out / "video.mp4") as reader:
+        fps = reader.get_meta_data()["fps"]
+        count = sum(1 for _ in reader)
+    assert fps == pytest.approx(25.0) and count == 3
 
 
 def test_unknown_scene_exits_2_naming_it(capsys):
@@ -106,3 +122,26 @@ def test_simulate_warns_about_an_intersecting_start_and_runs(tmp_path: Path):
     path.write_text(json.dumps(scene))
     with pytest.warns(UserWarning, match="not intersection-free"):
         assert main(["simulate", str(path), "--steps", "1", "--out", str(tmp_path / "out"), "--no-video"]) == 0
+
+
+def _python(code: str) -> subprocess.CompletedProcess:
+    """Runs ``code`` in a fresh interpreter (what a user's shell sees)."""
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
+
+
+def test_cli_imports_neither_torch_nor_warp_until_a_command_needs_them():
+    """``--help`` and input errors do not import torch, Warp or the simulator (they used to take
+    2–4 s to start; now ~0.1 s)."""
+    probe = _python(
+        "import sys\nfrom clothgrad.cli import main\n"
+        "try:\n    main(['simulate', 'no-such-scene'])\nexcept SystemExit:\n    pass\n"
+        "print(sorted(m for m in ('torch', 'warp', 'clothgrad.simulator') if m in sys.modules))"
+    )
+    assert probe.stdout.strip() == "[]" and "no-such-scene" in probe.stderr
+
+
+def test_import_prints_no_cuda_driver_warning():
+    """Importing the simulator (which initialises Warp) writes nothing to stderr, in particular
+    not Warp's "Could not find or load the NVIDIA CUDA driver" on a machine without one."""
+    probe = _python("import clothgrad\nclothgrad.Simulator\nimport warp\nprint(warp.is_cuda_available())")
+    assert probe.stderr == ""

@@ -18,8 +18,10 @@ from typing import Any, Sequence
 import torch
 import warp as wp
 
+from clothgrad._warp_runtime import init_warp
+
 wp.config.log_level = wp.LOG_WARNING
-wp.init()
+init_warp()
 
 
 @dataclass(frozen=True)

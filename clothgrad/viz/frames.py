@@ -11,6 +11,7 @@ Obstacles are given as ``(vertices, faces)`` pairs; ``vertices`` is either one s
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -98,10 +99,12 @@ def render_strip(
     count: int = 6,
     obstacles: Obstacles = (),
     title: str | None = None,
-    dt: float | None = None,
+    times: Sequence[float] | None = None,
     view: tuple[float, float] = _DEFAULT_VIEW,
 ) -> Path:
     """Renders ``count`` evenly spaced frames side by side into a PNG.
+
+    Each panel has a scale bar: a black bar along x with its length in metres.
 
     Args:
         path_png: The PNG file to write.
@@ -111,17 +114,17 @@ def render_strip(
         obstacles: ``(vertices [Vo, 3] or [T + 1, Vo, 3] m, faces [Fo, 3])`` per obstacle,
             drawn translucent grey.
         title: Figure title.
-        dt: Time between consecutive saved frames [s]; when given, each panel is stamped
-            with its time.
+        times: Time of each frame [s], T + 1 values; when given, each panel is stamped with
+            its time.
         view: Camera ``(elevation, azimuth)`` [degrees].
 
     Returns:
         The path written.
 
     Raises:
-        ValueError: For bad shapes or ``count < 1``.
+        ValueError: For bad shapes, ``count < 1`` or a wrong number of ``times``.
     """
-    scene = _RenderScene.build(positions, faces, obstacles)
+    scene = _RenderScene.build(positions, faces, obstacles, times)
     if count < 1:
         raise ValueError(f"render_strip: count must be >= 1, got {count}")
     shown = np.unique(np.linspace(0, scene.frame_count - 1, count).round().astype(int))
@@ -130,7 +133,7 @@ def render_strip(
     FigureCanvasAgg(figure)
     for i, k in enumerate(shown):
         panel = _Panel(figure.add_subplot(1, len(shown), i + 1, projection="3d"), scene, view)
-        panel.show(int(k), None if dt is None else f"t = {k * dt:.2f} s")
+        panel.show(int(k))
     if title:
         figure.suptitle(title)
     figure.subplots_adjust(left=0.0, right=1.0, bottom=0.08, top=0.9 if title else 1.0, wspace=0.0)
@@ -145,13 +148,14 @@ def render_video(
     *,
     fps: float = 25,
     obstacles: Obstacles = (),
-    dt: float | None = None,
+    times: Sequence[float] | None = None,
     view: tuple[float, float] = _DEFAULT_VIEW,
 ) -> Path:
-    """Renders every saved frame into an H.264 MP4 (640 × 480 px).
+    """Renders every saved frame into an H.264 MP4 (640 × 480 px), with a scale bar.
 
     One figure is drawn once and its collections are updated per frame. The ffmpeg binary is
-    the one shipped with ``imageio-ffmpeg``.
+    the one shipped with ``imageio-ffmpeg``. For real-time playback pass
+    ``fps = 1 / (time between frames)``.
 
     Args:
         path_mp4: The video file to write.
@@ -159,18 +163,18 @@ def render_video(
         faces: Cloth triangles, int [F, 3].
         fps: Frames per second of the video.
         obstacles: ``(vertices [Vo, 3] or [T + 1, Vo, 3] m, faces [Fo, 3])`` per obstacle.
-        dt: Time between consecutive saved frames [s]; when given, frames are time-stamped.
+        times: Time of each frame [s], T + 1 values; when given, frames are time-stamped.
         view: Camera ``(elevation, azimuth)`` [degrees].
 
     Returns:
         The path written.
 
     Raises:
-        ValueError: For bad shapes or a non-positive ``fps``.
+        ValueError: For bad shapes, a non-positive ``fps`` or a wrong number of ``times``.
     """
     import imageio.v2 as imageio
 
-    scene = _RenderScene.build(positions, faces, obstacles)
+    scene = _RenderScene.build(positions, faces, obstacles, times)
     if not fps > 0:
         raise ValueError(f"render_video: fps must be positive, got {fps}")
     figure = Figure(figsize=_VIDEO_INCHES, dpi=_DPI)
@@ -179,7 +183,7 @@ def render_video(
     writer = imageio.get_writer(path_mp4, format="FFMPEG", mode="I", fps=fps, codec="libx264")
     with writer:
         for k in range(scene.frame_count):
-            panel.show(k, None if dt is None else f"t = {k * dt:.2f} s")
+            panel.show(k)
             canvas.draw()
             writer.append_data(np.asarray(canvas.buffer_rgba())[..., :3].copy())
     return Path(path_mp4)
@@ -194,6 +198,7 @@ class _RenderScene:
         cloth_faces: Cloth triangles, int64 [F, 3].
         obstacles: Per obstacle: positions per frame [m], [T + 1, Vo, 3], and faces [Fo, 3].
         box_min, box_max: Corners of the view box [m], [3] (cubic padding around everything).
+        times: Time of each frame [s], [T + 1], or ``None``.
     """
 
     cloth: np.ndarray
@@ -201,16 +206,23 @@ class _RenderScene:
     obstacles: tuple[tuple[np.ndarray, np.ndarray], ...]
     box_min: np.ndarray
     box_max: np.ndarray
+    times: np.ndarray | None
 
     @property
     def frame_count(self) -> int:
         return int(self.cloth.shape[0])
 
     @staticmethod
-    def build(positions: ArrayLike, faces: ArrayLike, obstacles: Obstacles) -> "_RenderScene":
+    def build(
+        positions: ArrayLike, faces: ArrayLike, obstacles: Obstacles, times: Sequence[float] | None
+    ) -> "_RenderScene":
         """Checks and converts the inputs and computes the view box over all frames."""
         cloth = _as_positions(positions)
         frame_count = cloth.shape[0]
+        if times is not None:
+            times = np.asarray(times, dtype=np.float64)
+            if times.shape != (frame_count,):
+                raise ValueError(f"times must hold one time per frame ({frame_count}), got shape {times.shape}")
         solids = []
         for i, (vertices, obstacle_faces) in enumerate(obstacles):
             frames = _as_obstacle_frames(vertices, frame_count, where=f"obstacles[{i}]")
@@ -225,6 +237,7 @@ class _RenderScene:
             obstacles=tuple(solids),
             box_min=low - pad,
             box_max=high + pad,
+            times=times,
         )
 
 
@@ -250,15 +263,34 @@ class _Panel:
             scene.cloth[0][scene.cloth_faces], edgecolors=_CLOTH_EDGE, linewidths=0.2,
         ))
         self.stamp = axes.text2D(0.5, 0.0, "", transform=axes.transAxes, ha="center", va="top")
+        self._draw_scale_bar()
 
-    def show(self, frame: int, stamp: str | None) -> None:
-        """Moves every collection to ``frame`` and sets the time stamp (empty for ``None``)."""
+    def _draw_scale_bar(self) -> None:
+        """A bar along x at the near bottom edge of the view box, about a quarter of its width
+        long (1, 2 or 5 × a power of ten metres), labelled with its length."""
+        low, high = self.scene.box_min, self.scene.box_max
+        length = _round_length(0.25 * float(high[0] - low[0]))
+        start = np.array([low[0], low[1], low[2]])
+        end = start + np.array([length, 0.0, 0.0])
+        self.axes.plot(*np.stack([start, end]).T, color="black", linewidth=2.5, solid_capstyle="butt")
+        below = 0.5 * (start + end) - np.array([0.0, 0.0, 0.04 * float(high[2] - low[2])])
+        self.axes.text(*below, f"{length:g} m", ha="center", va="top", fontsize=8)
+
+    def show(self, frame: int) -> None:
+        """Moves every collection to ``frame`` and stamps its time (when the scene has times)."""
         for collection, (frames, solid_faces) in zip(self.solids, self.scene.obstacles):
             collection.set_verts(frames[frame][solid_faces])
         triangles = self.scene.cloth[frame][self.scene.cloth_faces]
         self.cloth.set_verts(triangles)
         self.cloth.set_facecolor(_shade(triangles))
-        self.stamp.set_text(stamp or "")
+        times = self.scene.times
+        self.stamp.set_text("" if times is None else f"t = {times[frame]:.2f} s")
+
+
+def _round_length(target: float) -> float:
+    """The largest of 1, 2, 5 × 10^k not above ``target`` [m] (> 0)."""
+    power = 10.0 ** math.floor(math.log10(target))
+    return max(m * power for m in (1.0, 2.0, 5.0) if m * power <= target * (1 + 1e-9))
 
 
 def _shade(triangles: np.ndarray) -> np.ndarray:

@@ -67,7 +67,7 @@ def test_strip_png_has_one_panel_per_frame_and_is_not_blank(tmp_path: Path):
     positions, faces = wavy_rollout(frames=5)
     path = render_strip(
         tmp_path / "strip.png", positions, faces, count=3, obstacles=[pyramid_obstacle()],
-        title="wavy", dt=0.02,
+        title="wavy", times=[0.0, 0.02, 0.04, 0.06, 0.08],
     )
     image = imageio.imread(path)
     assert image.shape[:2] == (300, 3 * 260)
@@ -91,10 +91,22 @@ def test_video_has_one_frame_per_position(tmp_path: Path):
     """A 3-frame rollout gives an MP4 that reads back as three 640 × 480 RGB frames."""
     positions, faces = wavy_rollout(frames=3)
     path = render_video(
-        tmp_path / "v.mp4", positions, faces, obstacles=[pyramid_obstacle()], dt=0.02
+        tmp_path / "v.mp4", positions, faces, obstacles=[pyramid_obstacle()], times=[0.0, 0.02, 0.04]
     )
     with imageio.get_reader(path) as reader:
         frames = [frame for frame in reader]  # not list(reader): its len() is inf
     assert len(frames) == 3
     assert frames[0].shape == (480, 640, 3)
     assert frames[0].std() > 10.0
+
+
+def test_strip_panels_have_a_scale_bar(tmp_path: Path):
+    """Without a title or time stamps the only black in a strip is each panel's scale bar
+    and its label, so every panel has black pixels; a wrong number of times is rejected."""
+    positions, faces = wavy_rollout(frames=3)
+    image = imageio.imread(render_strip(tmp_path / "s.png", positions, faces, count=3))
+    black = (image[..., :3] < 40).all(axis=-1)
+    for panel in np.split(black, 3, axis=1):
+        assert panel.sum() > 20
+    with pytest.raises(ValueError, match="one time per frame"):
+        render_strip(tmp_path / "t.png", positions, faces, times=[0.0, 0.1])
