@@ -76,6 +76,10 @@ class Simulator:
             raise ValueError(f"collision_backward must be 'qr' or 'kkt', got {collision_backward!r}")
         if contact_gradients not in ("full", "original"):
             raise ValueError(f"contact_gradients must be 'full' or 'original', got {contact_gradients!r}")
+        self._options = dict(
+            dtype=dtype, device=device, max_speed=max_speed, collision_backward=collision_backward,
+            initial_intersections=initial_intersections, contact_gradients=contact_gradients,
+        )
         self.scene = scene
         self.dtype = dtype
         self.device = torch.device(device)
@@ -95,6 +99,19 @@ class Simulator:
         self._check_geometry(f"scene {scene.name}: the initial positions", self.model.initial_x)
         if self._detector is not None:
             self._check_start_is_intersection_free(initial_intersections)
+
+    # ------------------------------------------------------------------------------ pickling
+    def __getstate__(self) -> dict:
+        # Warp objects (BVHs, kernel launches) hold ctypes pointers: pickle what the simulator
+        # was built from and build it again on load
+        return {"scene": self.scene, "options": self._options}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["scene"], **state["options"])
+
+    def options(self) -> dict:
+        """The keyword arguments this simulator was built with (``Simulator(scene, **options)``)."""
+        return dict(self._options)
 
     # ----------------------------------------------------------------------------- properties
     @property
@@ -195,6 +212,7 @@ class Simulator:
                 ``CollisionResolutionError`` (a ``SimulationError``) when the collision response
                 cannot make the step intersection-free.
         """
+        _check_autograd_mode(state, params, forces, handle_targets, obstacle_vertices)
         params = self._checked_params(params)
         self._check_state(state)
         if obstacle_vertices is not None:
@@ -231,6 +249,7 @@ class Simulator:
         Returns:
             Positions [m], [T + 1, V, 3] (index 0 is the start state).
         """
+        _check_autograd_mode(state, params, forces, handle_targets, obstacle_vertices)
         if not isinstance(num_steps, int) or num_steps < 0:
             raise ValueError(f"num_steps must be a non-negative int, got {num_steps!r}")
         if checkpoint_every is not None and (not isinstance(checkpoint_every, int) or checkpoint_every < 1):
@@ -306,6 +325,8 @@ class Simulator:
             x, v = self._respond(state, x, v, params, obstacle_start, obstacle_end, record)
         # keyed by step: a checkpointed segment recomputed in backward overwrites its records
         self._stats[n] = record
+        if torch.is_grad_enabled() and (x.requires_grad or v.requires_grad):
+            x, v = _FirstOrderOnly.apply(x, v)
         return State(x=x, v=v, step=n + 1)
 
     def _check_start_is_intersection_free(self, action: str) -> None:
@@ -417,6 +438,53 @@ class Simulator:
             if bool(getattr(params, name) < 0):
                 raise ValueError(f"params.{name} must be >= 0, got {float(getattr(params, name))}")
         return params
+
+
+_UNSUPPORTED_TRANSFORM = (
+    "clothgrad: {what} is not supported: the simulator's custom autograd Functions (Warp kernels, the "
+    "sparse solve and its adjoint, the zone QPs) give first-order reverse-mode gradients only. Use "
+    "loss.backward() or torch.autograd.grad (create_graph=False); for a batch, loop over its members"
+)
+
+
+def _check_autograd_mode(*inputs: object) -> None:
+    """torch.func transforms (grad, vmap, jacrev, jvp, ...) and forward-mode dual tensors would
+    fail inside a custom Function with a torch-internal message: refuse them here, clearly.
+
+    Args:
+        inputs: The user's inputs (states, params, tensors; anything else is skipped).
+    """
+    if torch._C._functorch.peek_interpreter_stack() is not None:
+        raise NotImplementedError(_UNSUPPORTED_TRANSFORM.format(what="a torch.func transform (grad, vmap, jacrev, jvp, ...)"))
+    tensors = []
+    for value in inputs:
+        if isinstance(value, State):
+            tensors += [value.x, value.v]
+        elif isinstance(value, Params):
+            tensors += list(value.tensors())
+        elif isinstance(value, torch.Tensor):
+            tensors.append(value)
+    if any(torch.autograd.forward_ad.unpack_dual(t).tangent is not None for t in tensors):
+        raise NotImplementedError(_UNSUPPORTED_TRANSFORM.format(what="forward-mode AD (dual tensors)"))
+
+
+class _FirstOrderOnly(torch.autograd.Function):
+    """The identity on a step's outputs ``(x, v)``, whose backward refuses double backward.
+
+    Its gradient is the identity; it runs before the backward of anything inside the step, and
+    grad mode is on in a backward only under ``create_graph=True``, whose second derivatives
+    the simulator's Functions do not provide.
+    """
+
+    @staticmethod
+    def forward(ctx, x, v):  # type: ignore[override]
+        return x.view_as(x), v.view_as(v)
+
+    @staticmethod
+    def backward(ctx, grad_x, grad_v):  # type: ignore[override]
+        if torch.is_grad_enabled():
+            raise NotImplementedError(_UNSUPPORTED_TRANSFORM.format(what="double backward (create_graph=True)"))
+        return grad_x, grad_v
 
 
 _STAT_KEYS = ("impacts", "zones", "zone_iterations", "qp_sizes", "rigid_zones", "proximity_pairs",
