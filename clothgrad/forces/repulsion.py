@@ -39,13 +39,15 @@ class ContactPairs:
 @dataclass
 class Repulsion:
     """Repulsion of P pairs: forces [P, 4, 3] N, blocks [P, 4, 4, 3, 3] N/m, and the contact
-    geometry friction needs: weights [P, 4], unit normals [P, 3], force magnitudes f_n [P] N."""
+    geometry friction needs: weights [P, 4], unit normals [P, 3], force magnitudes f_n [P] N and
+    their rate of growth as the pair closes, ``−∂f_n/∂d = k v / δ_r`` [P] N/m."""
 
     force: torch.Tensor
     jacobian: torch.Tensor
     weights: torch.Tensor
     normal: torch.Tensor
     magnitude: torch.Tensor
+    normal_stiffness: torch.Tensor
 
 
 def repulsion_forces(positions: torch.Tensor, contacts: ContactPairs, thickness: float) -> Repulsion:
@@ -63,6 +65,10 @@ def repulsion_forces(positions: torch.Tensor, contacts: ContactPairs, thickness:
     magnitude = k * depth**2 / (2 * thickness)
     force = (magnitude[:, None] * weights)[:, :, None] * normal[:, None, :]
     nn = normal[:, :, None] * normal[:, None, :]
-    coupling = -(k * depth / thickness)[:, None, None] * weights[:, :, None] * weights[:, None, :]
+    stiffness = k * depth / thickness
+    coupling = -stiffness[:, None, None] * weights[:, :, None] * weights[:, None, :]
     jacobian = coupling[:, :, :, None, None] * nn[:, None, None]
-    return Repulsion(force=force, jacobian=jacobian, weights=weights, normal=normal, magnitude=magnitude)
+    return Repulsion(
+        force=force, jacobian=jacobian, weights=weights, normal=normal, magnitude=magnitude,
+        normal_stiffness=stiffness,
+    )

@@ -218,13 +218,14 @@ def build_material(
 
 
 def dialect_options(dialect: Dialect) -> dict[str, Any]:
-    """The ``Scene`` fields a dialect fixes: lookups and the wind Jacobian (DESIGN §2.1b)."""
+    """The ``Scene`` fields a dialect fixes: lookups, the wind Jacobian and the friction bound
+    (docs/dialects.md)."""
     _check_dialect(dialect)
     if dialect == "diffsim":
         return {"dialect": dialect, "stretching_lookup": "tabulated",
-                "bending_lookup": "unfolded", "wind_jacobian": False}
+                "bending_lookup": "unfolded", "wind_jacobian": False, "friction_bound": "start"}
     return {"dialect": dialect, "stretching_lookup": "direct", "bending_lookup": "folded",
-            "wind_jacobian": True}
+            "wind_jacobian": True, "friction_bound": "step"}
 
 
 def transform_mesh(mesh: TriMesh, transform: Transform) -> TriMesh:

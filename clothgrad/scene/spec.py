@@ -17,6 +17,7 @@ from clothgrad.mesh.trimesh import TriMesh
 Dialect = Literal["arcsim", "diffsim"]
 StretchingLookup = Literal["direct", "tabulated"]
 BendingLookup = Literal["folded", "unfolded"]
+FrictionBound = Literal["step", "start"]
 
 
 @dataclass(frozen=True)
@@ -182,6 +183,9 @@ class Scene:
         stretching_lookup: ``"direct"`` (exact evaluation) or ``"tabulated"`` (30³ grid).
         bending_lookup: ``"folded"`` (ARCSim, |θ|) or ``"unfolded"`` (DiffSim, signed θ).
         wind_jacobian: Whether the wind's velocity Jacobian enters the implicit matrix.
+        friction_bound: The normal force that bounds friction (μ times it): ``"step"`` the
+            normal force the implicit step applies (``arcsim``), ``"start"`` the repulsion
+            force at the start of the step (ARCSim's and DiffSim's code; ``diffsim``).
         name: Scene name or file, for messages.
     """
 
@@ -202,4 +206,5 @@ class Scene:
     stretching_lookup: StretchingLookup = "direct"
     bending_lookup: BendingLookup = "folded"
     wind_jacobian: bool = True
+    friction_bound: FrictionBound = "step"
     name: str = "<scene>"

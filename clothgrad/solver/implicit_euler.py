@@ -101,37 +101,80 @@ def implicit_euler_step(
     jx_v = block_matvec(jx, cols, model.block_row_scatter, v)
     pattern = model.pattern
     if inputs.contacts is not None and inputs.contacts.count:
-        force, jx_v, matrix, pattern = _add_contacts(model, x, v, mass, inputs, force, jx_v, matrix, h)
+        contact = _ContactTerms(model, x, v, mass, inputs)
+        force, jx_v, matrix, pattern = contact.add_repulsion(force, jx_v, matrix, h)
+        if contact.has_friction:
+            if scene.friction_bound == "step":
+                # Coulomb bounds the friction impulse by μ × the normal impulse the step applies,
+                # not by the repulsion force at its start: at a fast touchdown the latter is far
+                # larger (the implicit solve lets the cloth come to rest in the layer instead).
+                # The normal forces are read off the step without friction (friction is
+                # tangential: on a flat contact it leaves them unchanged).
+                v_frictionless = v + block_solve(matrix, h * (force + h * jx_v), pattern)
+                normal_force = contact.step_normal_force(v_frictionless, h)
+            else:
+                normal_force = contact.repulsion.magnitude
+            force, matrix = contact.add_friction(force, matrix, normal_force, h)
     rhs = h * (force + h * jx_v)
     dv = block_solve(matrix, rhs, pattern)
     v_next = v + dv
     return x + h * v_next, v_next
 
 
-def _add_contacts(model: Model, x, v, mass, inputs: StepInputs, force, jx_v, matrix, h: float):
-    """Add the contacts' repulsion and friction to the force, ``∂f/∂x v`` and the matrix (whose
-    pattern grows by the blocks between cloth vertices of cloth–cloth pairs)."""
-    contacts = inputs.contacts
-    scene = model.scene
-    positions = torch.cat([x, inputs.obstacle_positions])
-    velocities = torch.cat([v, inputs.obstacle_velocities])
-    inverse_mass = torch.cat([1.0 / mass, mass.new_zeros(model.obstacle_vertex_count)])
-    if not inputs.contact_gradients:
-        positions, velocities, inverse_mass = positions.detach(), velocities.detach(), inverse_mass.detach()
-    repulsion = repulsion_forces(positions, contacts, scene.magic.repulsion_thickness)
-    verts = contacts.vertices
-    free = verts < model.vertex_count
-    mu = torch.where(free.all(1), scene.friction, scene.obstacle_friction).to(x.dtype)
-    friction_f, friction_jv = friction_forces(
-        velocities, verts, repulsion.weights, repulsion.normal, repulsion.magnitude, mu, inverse_mass, h
-    )
-    force = force.index_add(0, verts[free], (repulsion.force + friction_f)[free])
-    both = free[:, :, None] & free[:, None, :]
-    rows = verts[:, :, None].expand(-1, 4, 4)[both]
-    cols = verts[:, None, :].expand(-1, 4, 4)[both]
-    jx_blocks = repulsion.jacobian[both]
-    jx_v = jx_v.index_add(0, rows, torch.bmm(jx_blocks, v[cols].unsqueeze(-1)).squeeze(-1))
-    pattern, static_index, extra_index = model.extended_pattern(rows, cols)
-    grown = matrix.new_zeros(pattern.block_count, 3, 3).index_add(0, static_index, matrix)
-    grown = grown.index_add(0, extra_index, -(h * h) * jx_blocks - h * friction_jv[both])
-    return force, jx_v, grown, pattern
+class _ContactTerms:
+    """The contacts' repulsion and friction in the implicit system (the matrix pattern grows by
+    the blocks between cloth vertices of cloth–cloth pairs)."""
+
+    def __init__(self, model: Model, x: torch.Tensor, v: torch.Tensor, mass: torch.Tensor, inputs: StepInputs):
+        scene = model.scene
+        contacts = inputs.contacts
+        self.model, self.v, self.detached = model, v, not inputs.contact_gradients
+        positions = torch.cat([x, inputs.obstacle_positions])
+        velocities = torch.cat([v, inputs.obstacle_velocities])
+        inverse_mass = torch.cat([1.0 / mass, mass.new_zeros(model.obstacle_vertex_count)])
+        if self.detached:
+            positions, velocities, inverse_mass = positions.detach(), velocities.detach(), inverse_mass.detach()
+        self.velocities, self.inverse_mass = velocities, inverse_mass
+        self.repulsion = repulsion_forces(positions, contacts, scene.magic.repulsion_thickness)
+        self.vertices = contacts.vertices
+        self.free = self.vertices < model.vertex_count
+        self.mu = torch.where(self.free.all(1), scene.friction, scene.obstacle_friction).to(x.dtype)
+        self.has_friction = bool((self.mu > 0).any())
+        self.both = self.free[:, :, None] & self.free[:, None, :]
+        self.rows = self.vertices[:, :, None].expand(-1, 4, 4)[self.both]
+        self.cols = self.vertices[:, None, :].expand(-1, 4, 4)[self.both]
+        self.extra_index: torch.Tensor | None = None
+
+    def add_repulsion(self, force, jx_v, matrix, h: float):
+        """Force [V, 3], ``∂f/∂x v`` [V, 3] and matrix with the repulsion; the grown pattern."""
+        free, verts = self.free, self.vertices
+        force = force.index_add(0, verts[free], self.repulsion.force[free])
+        jx_blocks = self.repulsion.jacobian[self.both]
+        jx_v = jx_v.index_add(0, self.rows, torch.bmm(jx_blocks, self.v[self.cols].unsqueeze(-1)).squeeze(-1))
+        pattern, static_index, self.extra_index = self.model.extended_pattern(self.rows, self.cols)
+        grown = matrix.new_zeros(pattern.block_count, 3, 3).index_add(0, static_index, matrix)
+        grown = grown.index_add(0, self.extra_index, -(h * h) * jx_blocks)
+        return force, jx_v, grown, pattern
+
+    def step_normal_force(self, v_next: torch.Tensor, h: float) -> torch.Tensor:
+        """The repulsion force each pair exerts over a step ending at velocities ``v_next``
+        ([V, 3] m/s), as the linearised system applies it: ``f_n − (∂f_n/∂d)·h n·Σ_k w_k v⁺_k``
+        over the pair's cloth vertices (the matrix has no obstacle blocks), clamped at 0 [N], [P]."""
+        rep = self.repulsion
+        cloth_velocity = torch.where(
+            self.free[:, :, None], v_next[self.vertices.clamp(max=self.model.vertex_count - 1)], 0.0
+        )
+        approach = torch.einsum("pk,pki,pi->p", rep.weights, cloth_velocity, rep.normal)
+        force = (rep.magnitude - rep.normal_stiffness * h * approach).clamp(min=0.0)
+        return force.detach() if self.detached else force
+
+    def add_friction(self, force, matrix, normal_force: torch.Tensor, h: float):
+        """Force and matrix with friction bounded by ``μ × normal_force`` [N], [P] (after
+        ``add_repulsion``)."""
+        rep = self.repulsion
+        friction_f, friction_jv = friction_forces(
+            self.velocities, self.vertices, rep.weights, rep.normal, normal_force, self.mu, self.inverse_mass, h
+        )
+        force = force.index_add(0, self.vertices[self.free], friction_f[self.free])
+        matrix = matrix.index_add(0, self.extra_index, -h * friction_jv[self.both])
+        return force, matrix

@@ -56,6 +56,14 @@ def fast_throw() -> Scene:
     return scene(sheet(8, 0.4, origin=(-0.2, -0.2, 0.02), velocity=(0.5, 0.0, -4.0)), obstacles=[plane()])
 
 
+def touchdown() -> Scene:
+    """A 4×4 sheet thrown sideways at 2 m/s onto a plane from 9 mm above it: it enters the
+    repulsion layer in the second step and slides (no impacts). It stays on one side of the
+    plane's diagonal, where a vertex near the shared edge would also pair with the other
+    triangle (a tilted normal)."""
+    return scene(sheet(4, 0.2, origin=(0.3, -0.5, 0.009), velocity=(2.0, 0.3, -0.6)), obstacles=[plane()])
+
+
 def drape_over_edge() -> Scene:
     """A sheet falling across the sharp edge of a box."""
     return scene(sheet(8, 0.4, origin=(-0.3, -0.2, 0.21)), obstacles=[box((-0.5, -0.5, -0.2), (0.0, 0.5, 0.2))])

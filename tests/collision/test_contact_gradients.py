@@ -10,7 +10,9 @@ them.
 Tolerance 1e-4 relative, difference step 1e-4 relative to each input's scale: the errors
 measured are 1e-9 to 1e-5. Larger steps change which pairs are in contact (the stacked sheets'
 v0 at 1e-3: 2e-2; their x0, perturbed on a 1 cm scale, already at 1e-4: 5e-2, so x0 uses 1e-5),
-smaller ones meet the forward solvers' round-off (~1e-12 of the loss). The
+smaller ones meet the forward solvers' round-off (~1e-12 of the loss); the thrown sheet's
+obstacle positions use 1e-5: at 1e-4 one friction pair of its second step crosses from sliding
+to sticking (its Coulomb drag reaches the drag that stops it) within the perturbation (1.8e-2). The
 bending stiffness barely matters in three steps (derivative 7e-6 against 1e-3 for the others), so
 its step is 1e-3 (error 6e-5; 4e-4 at 1e-4, round-off). A missing term (e.g. the original code's
 cuts, tested below) shows up at 1e-1 or worse.
@@ -76,7 +78,7 @@ def point(sim: cg.Simulator, start: cg.State) -> dict[str, torch.Tensor]:
 
 # positions are perturbed on the scale of the motion (1 cm), not of their coordinates
 SCALES = {"x0": 0.01, "obstacle_vertices": 0.01, "v0": 1.0, "forces": 1e-3}
-STEPS_FD = {"bending": 1e-3, "x0": 1e-5}
+STEPS_FD = {"bending": 1e-3, "x0": 1e-5, "obstacle_vertices": 1e-5}
 
 
 @pytest.fixture(scope="module", params=["throw", "stacked"])
@@ -158,3 +160,23 @@ def test_checkpointing_through_contact_gives_the_same_gradient(case):
     assert sum(sim.stats()["impacts"]) > 0
     for other in grads[1:]:
         torch.testing.assert_close(other, grads[0], rtol=1e-10, atol=1e-12 * float(grads[0].abs().max()))
+
+
+@pytest.mark.parametrize("name", ["v0", "x0", "density", "gravity", "forces", "obstacle_vertices"])
+def test_gradient_through_the_step_impulse_friction_bound(name):
+    """A sheet sliding into contact (arcsim: friction bounded by μ × the normal force the step
+    applies, read off a frictionless solve): directional derivatives match central differences.
+    The bound matters here: with the start-of-step repulsion force as the bound the sheet ends
+    at 0.54 m/s instead of 1.74 m/s. Measured errors 1e-8 to 2e-6."""
+    sim = cg.Simulator(scenes.touchdown())
+    loss, start = make_loss(sim)
+    inputs = point(sim, start)
+    with torch.no_grad():
+        sliding = sim.rollout(STEPS, state=start)
+        original = cg.Simulator(dataclasses.replace(sim.scene, friction_bound="start")).rollout(STEPS, state=start)
+    assert sum(sim.stats()["proximity_pairs"]) > 0 and sum(sim.stats()["impacts"]) == 0
+    speed = lambda xs: float((xs[-1, :, 0] - xs[-2, :, 0]).mean()) / sim.dt  # noqa: E731
+    assert speed(sliding) - speed(original) > 0.9
+    report = cg.gradcheck(loss, {name: inputs[name]}, scales=SCALES, step=STEPS_FD.get(name, 1e-4), tolerance=TOLERANCE)
+    assert abs(report.checks[name][0].analytic) > 1e-8
+    assert report.ok, str(report)

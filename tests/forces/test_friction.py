@@ -65,3 +65,52 @@ def test_sheet_sliding_on_a_plane_decelerates_at_mu_g(mu, low, high):
     speed = float(state.v[:, 0].mean())
     print(f"mu={mu}: mean x-velocity after 0.2 s = {speed:.3f} m/s")
     assert low < speed < high, speed
+
+
+def _basket_thrown(dialect: str, vz: float = 0.0) -> tuple[cg.Simulator, cg.State]:
+    """The basket scene's cloth thrown at (2, 0, vz) m/s: it falls 1.7 cm onto the table and
+    slides (touchdown in the 6th step for vz = 0)."""
+    sim = cg.Simulator(cg.load_scene("basket", dialect=dialect))
+    start = sim.initial_state()
+    v0 = torch.zeros_like(start.v)
+    v0[:, 0], v0[:, 2] = 2.0, vz
+    return sim, cg.State(x=start.x, v=v0)
+
+
+def _sliding_losses(sim: cg.Simulator, state: cg.State, steps: int) -> list[tuple[float, float]]:
+    """Per step from the first contact on: (loss of the mean x-velocity [m/s], Coulomb's bound
+    μ × the normal impulse per unit mass the step applied, from the change of the mean
+    z-velocity less gravity's [m/s])."""
+    mu, h, g = sim.scene.obstacle_friction, sim.dt, float(sim.scene.gravity[2])
+    rows = []
+    with torch.no_grad():
+        while len(rows) < steps:
+            after = sim.step(state)
+            if sim.stats()["proximity_pairs"][-1]:
+                normal = float(after.v[:, 2].mean() - state.v[:, 2].mean()) - g * h
+                rows.append((float(state.v[:, 0].mean() - after.v[:, 0].mean()), mu * normal))
+            state = after
+    return rows
+
+
+def test_fast_touchdown_friction_obeys_coulomb_with_the_step_impulse():
+    """arcsim: in the four steps from touchdown the sliding speed drops by at most μ × the
+    normal impulse those steps apply, and by at least 90 % of it (it slides, 2 → 1.75 m/s).
+    Bounded by the repulsion force at the start of the step (the original rule) the speed
+    halved each step instead (2 → 1 → 0.5 → 0.29 m/s against allowed losses of 0.21, 0.013,
+    0.019 m/s)."""
+    sim, state = _basket_thrown("arcsim")
+    rows = _sliding_losses(sim, state, 4)
+    print("loss, bound [m/s]:", [(round(a, 4), round(b, 4)) for a, b in rows])
+    for loss, bound in rows:
+        assert 0.9 * bound <= loss <= bound * (1 + 1e-6), rows
+    assert rows[0][1] > 0.15  # the touchdown step's normal impulse: stopping 0.7 m/s of fall
+
+
+def test_diffsim_dialect_keeps_the_start_of_step_bound():
+    """diffsim keeps the original code's rule (μ × the repulsion force at the start of the
+    step): at the same touchdown its first contact step halves the sliding speed."""
+    sim, state = _basket_thrown("diffsim")
+    assert sim.scene.friction_bound == "start"
+    (loss, bound), = _sliding_losses(sim, state, 1)
+    assert loss == pytest.approx(1.0, abs=1e-3) and loss > 4 * bound
