@@ -84,7 +84,7 @@ class Simulator:
         )
         self.scene = scene
         self.dtype = dtype
-        self.device = torch.device(device)
+        self.device = _checked_device(device)
         self.max_speed = float(max_speed)
         self.collision_backward = collision_backward
         self.contact_gradients = contact_gradients
@@ -483,6 +483,28 @@ class Simulator:
             if bool(getattr(params, name) < 0):
                 raise ValueError(f"params.{name} must be >= 0, got {float(getattr(params, name))}")
         return params
+
+
+def _checked_device(device: str | torch.device) -> torch.device:
+    """The simulator's device: the CPU, or a CUDA device both torch and Warp can use (the Warp
+    kernels run on it; docs/api.md says what runs where)."""
+    device = torch.device(device)
+    if device.type == "cpu":
+        return device
+    if device.type != "cuda":
+        raise ValueError(f"device must be 'cpu' or a CUDA device ('cuda', 'cuda:1', ...), got {str(device)!r}")
+    if not torch.cuda.is_available():
+        raise ValueError(
+            f"device {str(device)!r}: torch sees no CUDA device (torch {torch.__version__}, "
+            f"CUDA build: {torch.version.cuda or 'no'}); install a CUDA build of torch or use device='cpu'"
+        )
+    import warp as wp
+
+    if not wp.is_cuda_available():
+        raise ValueError(f"device {str(device)!r}: Warp finds no CUDA driver or device; use device='cpu'")
+    if device.index is None:
+        device = torch.device("cuda", torch.cuda.current_device())
+    return device
 
 
 _UNSUPPORTED_TRANSFORM = (

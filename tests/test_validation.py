@@ -212,3 +212,15 @@ def test_state_step_must_be_a_non_negative_int():
         with pytest.raises(TypeError, match="State.step must be an int"):
             cg.State(x=x, v=x, step=bad)
     assert cg.State(x=x, v=x, step=np.int64(3)).step == 3
+
+
+def test_unusable_device_is_named():
+    """A device other than the CPU or CUDA, and CUDA where torch or Warp has none, raise a
+    ValueError saying so (not torch's "Torch not compiled with CUDA enabled" from deep inside)."""
+    scene = hanging_sheet(2)
+    with pytest.raises(ValueError, match="device must be 'cpu' or a CUDA device"):
+        cg.Simulator(scene, device="mps")
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    with pytest.raises(ValueError, match="device 'cuda': torch sees no CUDA device"):
+        cg.Simulator(scene, device="cuda")

@@ -1,5 +1,6 @@
 """Triangle meshes on the host (NumPy): the container, file I/O, grids, topology, validation."""
 
+from clothgrad.mesh.box import box_mesh
 from clothgrad.mesh.grid import grid_mesh
 from clothgrad.mesh.io import read_mesh, write_mesh
 from clothgrad.mesh.obj import read_obj, write_obj
@@ -10,6 +11,7 @@ from clothgrad.mesh.trimesh import TriMesh
 __all__ = [
     "MeshTopology",
     "TriMesh",
+    "box_mesh",
     "build_topology",
     "grid_mesh",
     "mesh_edges",

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from clothgrad.materials.library import load_material
-from clothgrad.mesh import grid_mesh, read_mesh, validate_mesh
+from clothgrad.mesh import box_mesh, grid_mesh, read_mesh, validate_mesh
 from clothgrad.mesh.trimesh import TriMesh
 from clothgrad.scene.loader import (
     DATA_DIR,
@@ -28,7 +28,7 @@ from clothgrad.scene.loader import (
     dialect_options,
     transform_mesh,
 )
-from clothgrad.scene.motion import parse_transform
+from clothgrad.scene.motion import as_vector, parse_transform
 from clothgrad.scene.spec import (
     ClothSpec,
     Dialect,
@@ -141,7 +141,11 @@ def pyramid(
 
 
 def basket(
-    *, material: str = "gray-interlock", dialect: Dialect = "arcsim", **overrides: Any
+    *,
+    material: str = "gray-interlock",
+    dialect: Dialect = "arcsim",
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    **overrides: Any,
 ) -> Scene:
     """Motion control (paper §4.3, ``demo_throw.json``): throw a cloth into a basket.
 
@@ -151,24 +155,29 @@ def basket(
     0.01 s (0.04 / 4), 7 s, no wind (density 0). The material is the fabric's true SI values ×
     thicken 2 in both dialects.
 
+    The cloth starts at rest 1.7 cm above the table, settles onto it and lies still: the scene
+    is the start of the control problem (forces on the cloth's corners throw it), not a motion
+    by itself. ``velocity`` gives the whole cloth an initial velocity instead (e.g. (2, 0, 0)
+    m/s: it lands on the table sliding and slows at μ g, μ = 0.3).
+
     The shipped ``demo_throw.json`` lacks the table (and ends at 5 s): the paper says the cloth
-    starts on a table, and ``table.obj``'s top lies 1.7 cm below the cloth (README §2), so it is
-    added here.
+    starts on a table, and ``table.obj``'s top lies 1.7 cm below the cloth, so it is added here.
 
     Args:
         material: The material (default gray-interlock, the paper's).
         dialect: ``"arcsim"`` or ``"diffsim"``.
+        velocity: Initial velocity of every cloth node [m/s] (default at rest, the paper's).
         **overrides: ``dt``, ``frame_steps``, ``gravity``, ``wind_velocity``.
     """
     placement = parse_transform(
         {"scale": 0.7, "rotate": [180, 0, 1, 0], "translate": [-3, 0, 2]}, where="basket"
     )
+    cloth = transform_mesh(_data_mesh("big_flag.obj"), placement)
+    start = as_vector(velocity, where="basket: velocity")
+    cloth = replace(cloth, velocities=np.tile(start, (cloth.vertex_count, 1)))
     scene = Scene(
         dt=0.04 / 4,
-        cloths=(ClothSpec(
-            mesh=transform_mesh(_data_mesh("big_flag.obj"), placement),
-            material=_true_material(material),
-        ),),
+        cloths=(ClothSpec(mesh=cloth, material=_true_material(material)),),
         frame_time=0.04,
         frame_steps=4,
         end_time=7.0,
@@ -189,11 +198,13 @@ def basket(
 def drop(
     *, material: str = "gray-interlock", dialect: Dialect = "arcsim", **overrides: Any
 ) -> Scene:
-    """A small demo: a horizontal 1 m × 1 m sheet held at two corners swings down.
+    """A small contact demo: a 1 m × 1 m sheet dropped onto a box drapes over its edges.
 
-    A 16 × 16-cell :func:`~clothgrad.mesh.grid_mesh` (289 nodes) at height 1 m, x, y ∈
-    [−0.5, 0.5] m, at rest; the two corners on the edge y = −0.5 m (nodes 0 and 16) are held
-    by handles; gravity only, no obstacles; dt 0.02 s, 2 s. Material: true SI × thicken 2.
+    A flat 16 × 16-cell :func:`~clothgrad.mesh.grid_mesh` (289 nodes), x, y ∈ [−0.5, 0.5] m,
+    at rest 5 cm above the top (z = 0) of the box x, y ∈ [−0.25, 0.25] m, z ∈ [−0.5, 0] m;
+    gravity only. It lands after about 0.1 s (repulsion, friction, impacts with the box) and
+    its overhang falls and folds at the box's corners (cloth–cloth contact). dt 0.02 s, 2 s.
+    Material: true SI × thicken 2.
 
     Args:
         material: The material (default gray-interlock).
@@ -203,7 +214,7 @@ def drop(
     cells = 16
     sheet = transform_mesh(
         grid_mesh(cells, cells, width=1.0, height=1.0),
-        Transform(translate=np.array([-0.5, -0.5, 1.0])),
+        Transform(translate=np.array([-0.5, -0.5, _DROP_HEIGHT])),
     )
     sheet = replace(sheet, velocities=np.zeros_like(sheet.vertices))
     validate_mesh(sheet)
@@ -213,14 +224,19 @@ def drop(
         frame_time=0.04,
         frame_steps=2,
         end_time=2.0,
-        handles=(HandleSpec(nodes=np.array([0, cells], dtype=np.int64)),),
+        obstacles=(ObstacleSpec(mesh=box_mesh((-0.25, -0.25, -0.5), (0.25, 0.25, 0.0))),),
         gravity=np.array(_GRAVITY),
+        wind=WindSpec(density=0.0),
         magic=_PAPER_MAGIC,
         disable=frozenset({"remeshing"}),
         name="drop",
         **dialect_options(dialect),
     )
     return apply_overrides(scene, overrides, also_allowed=("material", "dialect"))
+
+
+_DROP_HEIGHT = 0.05
+"""Height [m] of the ``drop`` sheet above the box top."""
 
 
 BUILTIN_SCENES: dict[str, Callable[..., Scene]] = {

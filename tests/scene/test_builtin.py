@@ -6,7 +6,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
+from clothgrad import Simulator
 from clothgrad.materials import FABRICS, load_material
 from clothgrad.scene import load_scene, load_scene_file, scene_names
 
@@ -133,13 +135,36 @@ def test_basket_cloth_equals_demo_throw_json():
 
 
 def test_drop():
-    """drop: a 16 × 16-cell sheet at rest, two corners held, gravity only."""
+    """drop: a 16 × 16-cell sheet at rest 5 cm above a box, no handles, gravity only."""
     scene = load_scene("drop")
     mesh = scene.cloths[0].mesh
-    assert mesh.vertex_count == 289 and not scene.obstacles
-    np.testing.assert_array_equal(mesh.vertices[scene.handles[0].nodes],
-                                  [[-0.5, -0.5, 1.0], [0.5, -0.5, 1.0]])
+    assert mesh.vertex_count == 289 and not scene.handles and len(scene.obstacles) == 1
+    np.testing.assert_allclose(mesh.vertices[:, 2], 0.05)
+    box = scene.obstacles[0].mesh.vertices
+    np.testing.assert_array_equal(box.min(axis=0), [-0.25, -0.25, -0.5])
+    np.testing.assert_array_equal(box.max(axis=0), [0.25, 0.25, 0.0])
     assert not mesh.velocities.any() and not scene.wind.velocity.any()
+
+
+def test_drop_lands_on_the_box():
+    """The drop sheet reaches the box in its 6th step: repulsion pairs appear, and the part over
+    the box top rests within the repulsion thickness above it (it had no contact before)."""
+    sim = Simulator(load_scene("drop"))
+    with torch.no_grad():
+        xs = sim.rollout(8)
+    pairs = sim.stats()["proximity_pairs"]
+    assert pairs[0] == 0 and pairs[-1] > 100
+    over = (xs[-1, :, 0].abs() < 0.2) & (xs[-1, :, 1].abs() < 0.2)
+    assert 0.0 < float(xs[-1, over, 2].min()) and float(xs[-1, over, 2].max()) < 5e-3
+
+
+def test_basket_starts_at_rest_or_thrown():
+    """basket's cloth starts at rest (the control problem's start); ``velocity`` throws it."""
+    assert not load_scene("basket").cloths[0].mesh.velocities.any()
+    thrown = load_scene("basket", velocity=(2.0, 0.0, -0.1)).cloths[0].mesh.velocities
+    np.testing.assert_array_equal(thrown, np.tile([2.0, 0.0, -0.1], (81, 1)))
+    with pytest.raises(ValueError, match="velocity"):
+        load_scene("basket", velocity=(2.0, 0.0))
 
 
 def test_builtin_overrides_and_unknown_options():
