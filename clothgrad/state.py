@@ -60,7 +60,7 @@ class Params:
 
     Attributes:
         density: Area density [kg/m²], shape [].
-        stretching: Stretching table [N/m], shape [6, 4] (DESIGN §2.1).
+        stretching: Stretching table [N/m], shape [6, 4] (docs/method.md §1.2).
         bending: Bending table [N·m], shape [3, 5].
         wind_velocity: Wind velocity [m/s], shape [3].
         gravity: Gravitational acceleration [m/s²], shape [3].

@@ -1,4 +1,4 @@
-"""Warp kernels of the continuous collision detection narrow phase (DESIGN §2.3).
+"""Warp kernels of the continuous collision detection narrow phase (docs/method.md §3).
 
 One thread per query. A query is four moving points, rows ``X0`` at ``t = 0`` and ``X1`` at
 ``t = 1`` (``X(t) = (1 − t) X0 + t X1``): vertex–face ``(p, a, b, c)`` or edge–edge

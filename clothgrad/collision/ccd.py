@@ -1,4 +1,4 @@
-"""Continuous collision detection, narrow phase (DESIGN §2.3; paper §3.3, eqs. 6–7).
+"""Continuous collision detection, narrow phase (docs/method.md §3; paper §3.3, eqs. 6–7).
 
 A query is four points moving linearly over the step, ``x(t) = (1 − t) x0 + t x1`` with
 ``t ∈ [0, 1]``; ``x0`` and ``x1`` are float64 tensors of shape [N, 4, 3] [m]:

@@ -1,4 +1,4 @@
-"""Impacts between the start and the candidate end positions of a step (DESIGN §2.3).
+"""Impacts between the start and the candidate end positions of a step (docs/method.md §3).
 
 Broad phase (BVH over swept boxes, each pair found tested with the CCD's conservative
 prefilter in the same traversal) → narrow phase (continuous collision detection for each

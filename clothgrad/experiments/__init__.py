@@ -1,1 +1,1 @@
-"""The paper's experiments (DESIGN §4), run from ``clothgrad experiment NAME``."""
+"""The paper's experiments (its §4), run from ``clothgrad experiment NAME``."""

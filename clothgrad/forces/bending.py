@@ -1,4 +1,4 @@
-"""Discrete-shell bending on interior edges (DESIGN §2.1).
+"""Discrete-shell bending on interior edges (docs/method.md §1.3).
 
 Hinge ``(x0, x1, x2, x3)``: edge ``e = x1 − x0``, ``x2`` opposite in the first face (normal
 ``nA = e × (x2 − x0)``), ``x3`` opposite in the second (``nB = (x3 − x0) × e``). The signed

@@ -1,4 +1,4 @@
-"""Stiffness-proportional damping (ARCSim's ``damping``; DESIGN §2.1).
+"""Stiffness-proportional damping (ARCSim's ``damping``; docs/method.md §1.4).
 
 ``f_d = γ K v`` with ``K = ∂f/∂x`` of the internal (stretching + bending) forces and γ [s]; its
 velocity Jacobian is ``γ K``.

@@ -1,4 +1,4 @@
-"""Coulomb friction at close pairs, linearised into the implicit system (as ARCSim; DESIGN §2.1).
+"""Coulomb friction at close pairs, linearised into the implicit system (docs/method.md §1.6).
 
 For a pair with weights ``w``, normal ``n`` and repulsion force magnitude ``f_n``, the relative
 tangential velocity is ``v_t = (I − n nᵀ) Σ_k w_k v_k``. Friction acts like a viscous drag

@@ -1,4 +1,4 @@
-"""Handles: soft springs pulling vertices to targets (ARCSim node handles; DESIGN §2.1).
+"""Handles: soft springs pulling vertices to targets (ARCSim node handles; docs/method.md §1.4).
 
 ``f_i = w_i k_h (t_i − x_i)`` per axis, with schedule weight ``w_i`` in [0, 1]; the matrix block
 is the diagonal ``∂f_i/∂x_i = −w_i k_h I``.

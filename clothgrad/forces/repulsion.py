@@ -1,4 +1,4 @@
-"""Repulsion between close primitives (ARCSim's proximity penalty; DESIGN §2.1).
+"""Repulsion between close primitives (ARCSim's proximity penalty; docs/method.md §1.5).
 
 For a vertex–face or edge–edge pair at distance ``d < δ_r`` (the repulsion thickness) the energy
 is ``k v³ / (6 δ_r)`` with ``v = δ_r − d`` and ``k = collision_stiffness × (smallest cloth area of

@@ -1,4 +1,4 @@
-"""Anisotropic nonlinear membrane stretching (Wang et al. 2011, as in ARCSim; DESIGN §2.1).
+"""Anisotropic nonlinear membrane stretching (Wang et al. 2011, as in ARCSim; docs/method.md §1.2).
 
 Per face, with deformation gradient columns ``xu = F[:, 0]``, ``xv = F[:, 1]`` and Green strain
 ``G = ½ (FᵀF − I)``, the energy is ``A ψ(G)`` with

@@ -1,4 +1,4 @@
-"""Aerodynamic force of a uniform wind on each face (ARCSim's wind model; DESIGN §2.1).
+"""Aerodynamic force of a uniform wind on each face (ARCSim's wind model; docs/method.md §1.4).
 
 Per face with material area ``A`` and unit normal ``n``: ``v_rel = w − (v0 + v1 + v2)/3``,
 ``v_n = n·v_rel`` and ``f = ρ A |v_n| v_n n + c_d A (v_rel − v_n n)``, a third to each vertex.

@@ -1,6 +1,6 @@
 """The material library: measured fabrics and other sheets as package data, and their loader.
 
-A material file gives an area density and two tables (``shared/data/README.md`` §1.1): the
+A material file gives an area density and two tables (docs/scenes.md): the
 stretching table [6, 4] in N/m and the bending table [3, 5] in N·m. Two file formats are read:
 
 - the project's own (``clothgrad/data/materials/*.json``): ``{"format": "clothgrad-material/1",
@@ -9,7 +9,7 @@ stretching table [6, 4] in N/m and the bending table [3, 5] in N·m. Two file fo
   ``//`` comments (as ``aluminium.json`` has).
 
 Files with ``scaled_units`` hold DiffSim's scaled numbers (stretching in kN/m, bending in
-1e-4 N·m; README §1.4): :meth:`RawMaterial.to_si` converts them.
+1e-4 N·m; docs/dialects.md): :meth:`RawMaterial.to_si` converts them.
 """
 
 from __future__ import annotations
@@ -27,10 +27,10 @@ FORMAT = "clothgrad-material/1"
 """The ``format`` tag of the project's material files."""
 
 DIFFSIM_STRETCHING_SCALE = 1e3
-"""DiffSim multiplies every loaded stretching table by this (README §1.4)."""
+"""DiffSim multiplies every loaded stretching table by this (docs/dialects.md)."""
 
 DIFFSIM_BENDING_SCALE = 1e-4
-"""DiffSim multiplies every loaded bending table by this (README §1.4)."""
+"""DiffSim multiplies every loaded bending table by this (docs/dialects.md)."""
 
 FABRICS: tuple[str, ...] = (
     "11oz-black-denim",
@@ -104,7 +104,7 @@ class RawMaterial:
 
 
 def material_names() -> list[str]:
-    """The ten measured fabrics, in the paper's order (README §1)."""
+    """The ten measured fabrics, in the paper's order (its Table 2)."""
     return list(FABRICS)
 
 

@@ -1,4 +1,4 @@
-"""Material lookups in plain PyTorch (DESIGN §2.1, §2.1b).
+"""Material lookups in plain PyTorch (docs/method.md §1.2–1.3, docs/dialects.md).
 
 These are the reference definitions: the Warp kernels in ``clothgrad.forces`` evaluate the same
 formulas per element, and the tests compare the two. They are differentiable in every table entry.

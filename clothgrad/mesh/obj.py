@@ -1,6 +1,6 @@
 """Reading and writing meshes in the ARCSim OBJ dialect (and plain Wavefront OBJ).
 
-The ARCSim dialect (``shared/data/README.md`` §2) separates *nodes* (``v`` lines, world
+The ARCSim dialect (docs/scenes.md, cloth ``mesh``) separates *nodes* (``v`` lines, world
 positions, the simulation vertices) from *vertices* (``vt`` lines, 2-D material coordinates) and
 adds per-node records after each ``v`` line (``nv`` velocity, ``ny`` plastic embedding) as well
 as label, edge and plasticity records. Faces are ``f n/t n/t n/t``. A plain OBJ file (obstacles

@@ -1,4 +1,4 @@
-"""Impact constraints as differentiable functions of the positions (paper §3.3–3.4; DESIGN §2.3–2.4).
+"""Impact constraints as differentiable functions of the positions (paper §3.3–3.4; docs/method.md §4, §5.5).
 
 An impact found by the CCD between start positions ``s`` and end positions ``e`` (the iterate of
 the impact-zone pass that found it) has a time ``t``, weights ``w`` and a unit normal ``n`` at the
@@ -14,7 +14,7 @@ The forward values are exactly the detector's. The derivatives are those of the 
 - ``w`` and ``n`` through the closest-point formulas evaluated at ``y``.
 
 With ``time_gradient=False`` the impact time is a constant (the original code's cut; the
-ablation of DESIGN §4 measures the difference).
+ablation experiment measures the difference).
 """
 
 from __future__ import annotations

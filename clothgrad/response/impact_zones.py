@@ -1,4 +1,4 @@
-"""Collision response by non-rigid impact zones (Harmon et al. 2008; paper §3.4; DESIGN §2.4).
+"""Collision response by non-rigid impact zones (Harmon et al. 2008; paper §3.4; docs/method.md §4).
 
 Loop: detect impacts between the start positions and the current end positions → merge all
 impacts found so far into zones of cloth vertices that touch → for each zone solve

@@ -1,4 +1,4 @@
-"""The impact-zone QP (paper §3.4, DESIGN §2.4): an exact forward solve and two backward modes.
+"""The impact-zone QP (paper §3.4, docs/method.md §4, §5.4): an exact forward solve and two backward modes.
 
 For one zone with ``n`` free coordinates and ``m`` impacts,
 
@@ -417,7 +417,7 @@ def _as_backward_inputs(sol: QPSolution, x_tilde, w_diag, G, h, grad_z):
     return x_tilde, w_diag, G, h, grad_z
 
 
-# Derivation (paper §3.4.1–3.4.2, eqs. 10–21; DESIGN §2.4). At the solution (z*, λ), with the slack
+# Derivation (paper §3.4.1–3.4.2, eqs. 10–21; docs/method.md §5.4). At the solution (z*, λ), with the slack
 # s = G z* + h ≤ 0 and D(v) the diagonal matrix with the vector v on its diagonal (so D(λ) holds
 # the multipliers themselves), the KKT conditions are
 #     W (z* − x̃) + Gᵀ λ = 0,        D(λ) s = 0,        λ ≥ 0.

@@ -1,7 +1,7 @@
 """The built-in scenes: the paper's three experiments and a small demo, from the package data.
 
 Each scene is a function with keyword options that returns a :class:`Scene`; every one also
-takes ``dialect`` (``"arcsim"``, default, or ``"diffsim"``: DESIGN §2.1b) and the overrides of
+takes ``dialect`` (``"arcsim"``, default, or ``"diffsim"``: docs/dialects.md) and the overrides of
 :func:`clothgrad.scene.loader.apply_overrides` (``dt``, ``frame_steps``, ``gravity``,
 ``wind_velocity``). ``material`` is a built-in material name or a material file.
 
@@ -61,7 +61,7 @@ def wind(
     ``demo_wind.obj`` (16 × 16 cells, 289 nodes, 1 m × 1 m, hanging in the x–z plane) with its
     top corners (nodes 2, 3) held by handles, wind (5, 0, 0) m/s (density 1, drag 0), dt 0.02 s
     (frame time 0.04 s, 2 steps), 2 s. The mesh's small ``nv`` velocities (~1e-3 m/s) are
-    replaced by zero: the original targets start at rest (README §2.1). The material is the
+    replaced by zero: the original targets start at rest. The material is the
     fabric's true SI values × thicken 2 in both dialects (the target files cancel DiffSim's
     load scaling with ``stretching_mult`` 1e-3 and ``bending_mult`` 1e4).
 
@@ -101,7 +101,7 @@ def pyramid(
     ``demo_collision{r}x{r}.obj`` (with its velocities) inside the upside-down square pyramid
     ``contain.obj`` translated by (−0.5, −1, −0.55) m; dt 0.02 s; no wind. The material is the
     fabric × thicken 2 with no multipliers: SI in ``arcsim``; in ``diffsim`` the original's load
-    scaling stays in (stretching ×1e3, bending ×1e-4; README §1.4), as the ablation ran.
+    scaling stays in (stretching ×1e3, bending ×1e-4; docs/dialects.md), as the ablation ran.
 
     Args:
         resolution: Cells per side, one of 8, 16, 32, 64 (81 / 289 / 1089 / 4225 nodes).

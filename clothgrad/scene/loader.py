@@ -1,4 +1,4 @@
-"""The ARCSim/DiffSim JSON scene loader (``shared/data/README.md`` §3.1), strict.
+"""The ARCSim/DiffSim JSON scene loader (docs/scenes.md), strict.
 
 Every key at every level is checked against the keys ARCSim/DiffSim read; an unknown key, a
 value of the wrong type or out of range raises ``ValueError`` naming the key path
@@ -12,7 +12,7 @@ parent (ARCSim's layout keeps ``conf/`` beside ``meshes/`` and ``materials/``), 
 package does not ship. The package data comes before the parent because its ``init_mat`` files
 are marked ``scaled_units``; the original files' numbers are the same but carry no such mark.
 
-Dialects (DESIGN §2.1b, README §1.3–1.4): material tables are ``file × scale × multiplier ×
+Dialects (docs/dialects.md): material tables are ``file × scale × multiplier ×
 thicken``, where ``scale`` is the dialect's load-time scaling: DiffSim multiplies every file's
 stretching by 1e3 and bending by 1e-4; ``arcsim`` takes the file as SI, except for files in
 DiffSim's scaled units (``scaled_units``), which it converts to SI with the same factors. So a
@@ -168,7 +168,7 @@ def build_material(
     bending_mult: float = 1.0,
     damping: float = 0.0,
 ) -> MaterialSpec:
-    """The physical material of a scene's material entry (README §1.3–1.4).
+    """The physical material of a scene's material entry (docs/dialects.md).
 
     ``density = file × density_mult × thicken``; ``stretching = file × (s × stretching_mult ×
     thicken)`` and ``bending = file × (b × bending_mult × thicken)`` with the dialect's load

@@ -72,7 +72,7 @@ class MaterialSpec:
 
     Attributes:
         density: Area density [kg/m^2].
-        stretching: Stretching table [N/m], shape [6, 4] (DESIGN §2.1).
+        stretching: Stretching table [N/m], shape [6, 4] (docs/method.md §1.2).
         bending: Bending table [N·m], shape [3, 5].
         damping: Stiffness-proportional damping coefficient [s].
         name: Material name or file, for messages.
@@ -131,7 +131,7 @@ class ObstacleSpec:
 
 @dataclass(frozen=True)
 class WindSpec:
-    """Uniform wind (DESIGN §2.1).
+    """Uniform wind (docs/method.md §1.4).
 
     Attributes:
         velocity: Wind velocity [m/s], shape [3].
@@ -180,7 +180,7 @@ class Scene:
         magic: Collision and handle constants.
         disable: Disabled modules (``"proximity"``, ``"collision"``, ...).
         dialect: ``"arcsim"`` (multipliers literal) or ``"diffsim"`` (the original
-            differentiable simulator's conventions, DESIGN §2.1b).
+            differentiable simulator's conventions, docs/dialects.md).
         stretching_lookup: ``"direct"`` (exact evaluation) or ``"tabulated"`` (30³ grid).
         bending_lookup: Curvature at which the bending stiffness is read: ``"folded"``
             (ARCSim: |θ| of the current positions) or ``"signed"`` (DiffSim: the signed angle in

@@ -1,4 +1,4 @@
-"""One linearised backward-Euler step (Baraff–Witkin; DESIGN §2.2).
+"""One linearised backward-Euler step (Baraff–Witkin; docs/method.md §2).
 
 ``A Δv = b`` with ``A = M − h ∂f/∂v − h² ∂f/∂x`` and ``b = h (f + h ∂f/∂x v)``; then
 ``v⁺ = v + Δv`` and ``x⁺ = x + h v⁺``. Every quantity is a differentiable torch expression of

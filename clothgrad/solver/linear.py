@@ -1,4 +1,4 @@
-"""Sparse direct solve of the implicit system and its adjoint (paper §3.2, DESIGN §2.2).
+"""Sparse direct solve of the implicit system and its adjoint (paper §3.2, docs/method.md §2, §5.3).
 
 The matrix is given by its 3 × 3 blocks on a fixed ``BlockPattern``; it is factorized once per
 step with SuperLU (reused for the adjoint solve).
