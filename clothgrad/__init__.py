@@ -11,6 +11,7 @@ start without importing PyTorch and Warp until something needs them.
 from __future__ import annotations
 
 import importlib
+import importlib.util
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -40,9 +41,12 @@ __version__ = "0.1.0"
 
 
 def __getattr__(name: str) -> Any:
-    if name not in _SOURCES:
+    if name in _SOURCES:
+        value = getattr(importlib.import_module(_SOURCES[name]), name)
+    elif not name.startswith("_") and importlib.util.find_spec(f"clothgrad.{name}") is not None:
+        value = importlib.import_module(f"clothgrad.{name}")  # a subpackage: clothgrad.collision, ...
+    else:
         raise AttributeError(f"module 'clothgrad' has no attribute {name!r}")
-    value = getattr(importlib.import_module(_SOURCES[name]), name)
     globals()[name] = value
     return value
 

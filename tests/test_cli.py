@@ -145,3 +145,16 @@ def test_import_prints_no_cuda_driver_warning():
     not Warp's "Could not find or load the NVIDIA CUDA driver" on a machine without one."""
     probe = _python("import clothgrad\nclothgrad.Simulator\nimport warp\nprint(warp.is_cuda_available())")
     assert probe.stderr == ""
+
+
+def test_lazy_package_still_offers_every_public_name():
+    """After a plain ``import clothgrad`` every name of ``__all__`` and the subpackages
+    (``clothgrad.collision.ccd_vertex_face``, ``clothgrad.nn``) resolve; unknown names raise."""
+    probe = _python(
+        "import clothgrad as cg\n"
+        "assert all(getattr(cg, name) is not None for name in cg.__all__)\n"
+        "assert set(cg.__all__) <= set(dir(cg))\n"
+        "print(cg.collision.ccd_vertex_face.__name__, cg.nn.ClothSimulator.__name__)\n"
+        "try:\n    cg.no_such_name\nexcept AttributeError as error:\n    print(error)"
+    )
+    assert probe.stdout.splitlines() == ["ccd_vertex_face ClothSimulator", "module 'clothgrad' has no attribute 'no_such_name'"]
