@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from dataclasses import dataclass
 
 import torch
@@ -29,6 +30,13 @@ class State:
     step: int = 0
     geometry_x: torch.Tensor | None = None
 
+    def __post_init__(self) -> None:
+        if isinstance(self.step, bool) or not isinstance(self.step, numbers.Integral):
+            raise TypeError(f"State.step must be an int (steps since the initial state), got {self.step!r}")
+        if self.step < 0:
+            raise ValueError(f"State.step must be >= 0 (steps since the initial state), got {self.step}")
+        self.step = int(self.step)
+
 
 PARAM_SHAPES: dict[str, tuple[int, ...]] = {
     "density": (),
@@ -52,7 +60,7 @@ class Params:
 
     Attributes:
         density: Area density [kg/m²], shape [].
-        stretching: Stretching table [N/m], shape [6, 4] (DESIGN §2.1).
+        stretching: Stretching table [N/m], shape [6, 4] (docs/method.md §1.2).
         bending: Bending table [N·m], shape [3, 5].
         wind_velocity: Wind velocity [m/s], shape [3].
         gravity: Gravitational acceleration [m/s²], shape [3].

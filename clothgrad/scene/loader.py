@@ -1,4 +1,4 @@
-"""The ARCSim/DiffSim JSON scene loader (``shared/data/README.md`` §3.1), strict.
+"""The ARCSim/DiffSim JSON scene loader (docs/scenes.md), strict.
 
 Every key at every level is checked against the keys ARCSim/DiffSim read; an unknown key, a
 value of the wrong type or out of range raises ``ValueError`` naming the key path
@@ -12,7 +12,7 @@ parent (ARCSim's layout keeps ``conf/`` beside ``meshes/`` and ``materials/``), 
 package does not ship. The package data comes before the parent because its ``init_mat`` files
 are marked ``scaled_units``; the original files' numbers are the same but carry no such mark.
 
-Dialects (DESIGN §2.1b, README §1.3–1.4): material tables are ``file × scale × multiplier ×
+Dialects (docs/dialects.md): material tables are ``file × scale × multiplier ×
 thicken``, where ``scale`` is the dialect's load-time scaling: DiffSim multiplies every file's
 stretching by 1e3 and bending by 1e-4; ``arcsim`` takes the file as SI, except for files in
 DiffSim's scaled units (``scaled_units``), which it converts to SI with the same factors. So a
@@ -133,7 +133,7 @@ def load_scene_file(
     _check_override_names(overrides, OVERRIDES)
     material = overrides.pop("material", None)
     material_override = None if material is None else load_material(material)
-    data = read_jsonc(path)
+    data = _read_scene_json(path)
     try:
         scene = _parse_scene(data, path.parent, dialect, material_override, name=str(path))
     except FileNotFoundError as error:
@@ -141,6 +141,21 @@ def load_scene_file(
     except ValueError as error:
         raise ValueError(f"{path}: {error}") from error
     return apply_overrides(scene, overrides)
+
+
+def _read_scene_json(path: Path) -> Any:
+    """The parsed scene file; an empty, binary or non-JSON file (an OBJ mesh, say) is named as such."""
+    expected = "a scene file is a JSON object with 'frame_time' and 'cloths' (docs/scenes.md)"
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a text file; {expected}") from None
+    if not text.strip():
+        raise ValueError(f"{path}: the file is empty; {expected}")
+    try:
+        return read_jsonc(path)
+    except ValueError as error:
+        raise ValueError(f"{path}: {error.__cause__ or error} (not valid JSON; {expected})") from error
 
 
 def build_material(
@@ -153,7 +168,7 @@ def build_material(
     bending_mult: float = 1.0,
     damping: float = 0.0,
 ) -> MaterialSpec:
-    """The physical material of a scene's material entry (README §1.3–1.4).
+    """The physical material of a scene's material entry (docs/dialects.md).
 
     ``density = file × density_mult × thicken``; ``stretching = file × (s × stretching_mult ×
     thicken)`` and ``bending = file × (b × bending_mult × thicken)`` with the dialect's load
@@ -228,6 +243,8 @@ def dialect_options(dialect: Dialect) -> dict[str, Any]:
       unnormalized normal has ``|n|² < 1e-6`` m⁴ are skipped, which removes every vertex–face
       pair of cloth with triangles under 5e-4 m²), a pair kept by both its primitives counts
       twice, and obstacle primitives enter the stiffness with their world areas;
+    - friction is bounded by μ × the repulsion force at the start of the step
+      (``friction_bound="start"``; ``arcsim`` bounds it by the normal force the step applies);
     - after the implicit solve, ``project_outside`` moves vertices closer than the projection
       thickness out along the pair normals (detached) before ``x += h v``.
 
@@ -237,15 +254,17 @@ def dialect_options(dialect: Dialect) -> dict[str, Any]:
     only non-conflicting impacts per pass, detects exact crossings and solves each zone by an
     augmented Lagrangian to ~1e-6; ours detects at a tenth of the thickness and solves exactly),
     so after an impact the trajectories agree to ~1e-4 of the cloth size, not to print precision.
+    The same list, with the measurements, is in docs/dialects.md.
     """
     _check_dialect(dialect)
     if dialect == "diffsim":
         return {"dialect": dialect, "stretching_lookup": "tabulated", "bending_lookup": "signed",
                 "wind_jacobian": False, "cached_geometry": True,
-                "proximity_selection": "closest_per_side", "project_outside": True}
+                "proximity_selection": "closest_per_side", "project_outside": True,
+                "friction_bound": "start"}
     return {"dialect": dialect, "stretching_lookup": "direct", "bending_lookup": "folded",
             "wind_jacobian": True, "cached_geometry": False, "proximity_selection": "all",
-            "project_outside": False}
+            "project_outside": False, "friction_bound": "step"}
 
 
 def transform_mesh(mesh: TriMesh, transform: Transform) -> TriMesh:

@@ -18,6 +18,7 @@ Dialect = Literal["arcsim", "diffsim"]
 StretchingLookup = Literal["direct", "tabulated"]
 BendingLookup = Literal["folded", "signed"]
 ProximitySelection = Literal["all", "closest_per_side"]
+FrictionBound = Literal["step", "start"]
 
 
 @dataclass(frozen=True)
@@ -71,7 +72,7 @@ class MaterialSpec:
 
     Attributes:
         density: Area density [kg/m^2].
-        stretching: Stretching table [N/m], shape [6, 4] (DESIGN §2.1).
+        stretching: Stretching table [N/m], shape [6, 4] (docs/method.md §1.2).
         bending: Bending table [N·m], shape [3, 5].
         damping: Stiffness-proportional damping coefficient [s].
         name: Material name or file, for messages.
@@ -130,7 +131,7 @@ class ObstacleSpec:
 
 @dataclass(frozen=True)
 class WindSpec:
-    """Uniform wind (DESIGN §2.1).
+    """Uniform wind (docs/method.md §1.4).
 
     Attributes:
         velocity: Wind velocity [m/s], shape [3].
@@ -179,7 +180,7 @@ class Scene:
         magic: Collision and handle constants.
         disable: Disabled modules (``"proximity"``, ``"collision"``, ...).
         dialect: ``"arcsim"`` (multipliers literal) or ``"diffsim"`` (the original
-            differentiable simulator's conventions, DESIGN §2.1b).
+            differentiable simulator's conventions, docs/dialects.md).
         stretching_lookup: ``"direct"`` (exact evaluation) or ``"tabulated"`` (30³ grid).
         bending_lookup: Curvature at which the bending stiffness is read: ``"folded"``
             (ARCSim: |θ| of the current positions) or ``"signed"`` (DiffSim: the signed angle in
@@ -193,6 +194,9 @@ class Scene:
             pair whose closest points are interior).
         project_outside: DiffSim: after the implicit solve, vertices closer than the projection
             thickness are moved out along the pair normals (detached) before ``x += h v``.
+        friction_bound: The normal force that bounds friction (μ times it): ``"step"`` the
+            normal force the implicit step applies (``arcsim``), ``"start"`` the repulsion
+            force at the start of the step (ARCSim's and DiffSim's code; ``diffsim``).
         name: Scene name or file, for messages.
     """
 
@@ -216,4 +220,5 @@ class Scene:
     cached_geometry: bool = False
     proximity_selection: ProximitySelection = "all"
     project_outside: bool = False
+    friction_bound: FrictionBound = "step"
     name: str = "<scene>"
