@@ -15,14 +15,20 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import torch
+# torch, Warp and the simulator load inside the commands that use them: `--help` and input
+# errors come back without them
+from clothgrad.errors import SimulationError
+from clothgrad.scene import load_scene, scene_names
 
-from clothgrad import Scene, SimulationError, Simulator, load_scene, scene_names
+if TYPE_CHECKING:
+    import torch
+
+    from clothgrad import Scene, Simulator
 
 _MAX_DEFAULT_STEPS = 200
 _STEPS_WITHOUT_END_TIME = 50
-_MAX_VIDEO_FPS = 50.0
 
 
 class _InputError(Exception):
@@ -99,9 +105,12 @@ def _add_simulate(commands: argparse._SubParsersAction) -> None:
 
 
 def _run_simulate(args: argparse.Namespace) -> int:
+    scene = _load_scene(args)
+    import torch
+
+    from clothgrad import Simulator
     from clothgrad.viz import render_strip, render_video, write_frames
 
-    scene = _load_scene(args)
     try:
         sim = Simulator(
             scene,
@@ -120,17 +129,24 @@ def _run_simulate(args: argparse.Namespace) -> int:
     wall_time_s = time.perf_counter() - start
 
     faces = sim.faces
+    saved = _saved_steps(steps, scene.frame_steps)
+    frames = positions[saved]
     # all obstacles as one mesh, posed at every saved step (scripted motion)
-    obstacles = [(sim.obstacle_trajectory(steps), sim.obstacle_faces)] if sim.num_obstacle_vertices else []
-    mesh = sim.model.mesh if args.format == "obj" else None
-    write_frames(out / "frames", positions, faces, fmt=args.format, mesh=mesh)
-    render_strip(
-        out / "strip.png", positions, faces, obstacles=obstacles, title=scene.name, dt=sim.dt
+    obstacles = (
+        [(sim.obstacle_trajectory(steps)[saved], sim.obstacle_faces)] if sim.num_obstacle_vertices else []
     )
+    mesh = sim.model.mesh if args.format == "obj" else None
+    write_frames(out / "frames", frames, faces, fmt=args.format, mesh=mesh)
+    times = [k * sim.dt for k in saved]
+    render_strip(out / "strip.png", frames, faces, obstacles=obstacles, title=scene.name, times=times)
     if not args.no_video:
-        fps = min(_MAX_VIDEO_FPS, 1.0 / sim.dt)
-        render_video(out / "video.mp4", positions, faces, fps=fps, obstacles=obstacles, dt=sim.dt)
+        # one video frame per saved frame (the last one too, if steps is not a multiple of
+        # frame_steps): real time plays at 1 / frame_time
+        render_video(
+            out / "video.mp4", frames, faces, fps=1.0 / scene.frame_time, obstacles=obstacles, times=times
+        )
     summary = _summary(scene, sim, positions, steps, wall_time_s)
+    summary.update(frame_time=scene.frame_time, saved_steps=saved)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     print(f"{scene.name}: {steps} steps in {wall_time_s:.2f} s; wrote {out}")
     return 0
@@ -153,6 +169,13 @@ def _load_scene(args: argparse.Namespace) -> Scene:
         raise _InputError(message) from error
 
 
+def _saved_steps(steps: int, frame_steps: int) -> list[int]:
+    """The steps written as frames: every ``frame_steps``-th (the scene's frame time, as ARCSim
+    saves them) and the last."""
+    saved = list(range(0, steps + 1, frame_steps))
+    return saved if saved[-1] == steps else saved + [steps]
+
+
 def _default_steps(scene: Scene) -> int:
     """The scene's duration in steps, capped; a fixed count for scenes without an end."""
     if scene.end_time == float("inf"):
@@ -162,6 +185,7 @@ def _default_steps(scene: Scene) -> int:
 
 def _simulate(sim: Simulator, steps: int) -> torch.Tensor:
     """Positions [m], [steps + 1, V, 3], stepping with a progress bar (no autograd graph)."""
+    import torch
     from tqdm import tqdm
 
     state = sim.initial_state()
@@ -209,8 +233,12 @@ def _add_experiment_ablation(experiments: argparse._SubParsersAction) -> None:
     parser.add_argument("--repeats", type=_positive_int, default=3, help="timings per QP and mode; the fastest counts")
     parser.add_argument(
         "--repulsion", action=argparse.BooleanOptionalAction, default=True,
-        help="keep the scene's proximity repulsion (--no-repulsion: every contact is an impact, "
-        "which gives zones as large as the paper's)",
+        help="keep the scene's proximity repulsion (--no-repulsion: every contact is an impact)",
+    )
+    parser.add_argument(
+        "--dialect", choices=("diffsim", "arcsim"), default="diffsim",
+        help="diffsim (default): the paper's run, demo_collision.json as the original loaded it "
+        "(1000x stretching, 1e-4x bending); arcsim: the same fabric in SI units",
     )
     parser.add_argument("--quick", action="store_true", help="a seconds-long run: resolution 8, one timing")
     parser.add_argument("--json", type=Path, default=Path("results/ablation.json"), help="result file")
@@ -225,7 +253,7 @@ def _run_experiment_ablation(args: argparse.Namespace) -> int:
     plot = args.plot or args.json.with_suffix(".png")
     result = run_ablation(
         tuple(resolutions), steps=args.steps, repeats=1 if args.quick else args.repeats, repulsion=args.repulsion,
-        json_path=args.json, plot_path=plot, command=args.command_line,
+        dialect=args.dialect, json_path=args.json, plot_path=plot, command=args.command_line,
     )
     print(format_table(result))
     print(f"wrote {args.json} and {plot}")
@@ -353,6 +381,8 @@ def _add_bench_physics(benchmarks: argparse._SubParsersAction) -> None:
 
 
 def _run_bench_physics(args: argparse.Namespace) -> int:
+    import torch
+
     from clothgrad.benchmarks import format_table, run_physics_benchmark
 
     result = run_physics_benchmark(
