@@ -319,8 +319,6 @@ def _add_experiment_material(experiments: argparse._SubParsersAction) -> None:
     parser.add_argument("--observed-frames", type=Path, default=None, metavar="DIR",
                         help="read observations from 0000_00.obj, 0001_00.obj, ... (or frame_0000.obj, ...) "
                         "in DIR (one fabric) or DIR/<fabric>/")
-    parser.add_argument("--observed-stride", type=_positive_int, default=1, metavar="K",
-                        help="files per frame in DIR (2 for `clothgrad simulate wind` output: one file per step)")
     parser.add_argument("--frames-input", type=_positive_int, default=None, help="input frames (default 25; --quick 3)")
     parser.add_argument("--frames-eval", type=_positive_int, default=None, help="evaluated frames (default 50; --quick 6)")
     parser.add_argument("--max-iterations", type=_positive_int, default=None,
@@ -350,7 +348,7 @@ def _run_experiment_material(args: argparse.Namespace) -> int:
         settings = EstimationSettings(**{**quick, **{k: v for k, v in given.items() if v is not None}})
         result = run_material_experiment(
             **({"fabrics": fabrics} if fabrics else {}), methods=args.methods, dialect=args.dialect, settings=settings,
-            observed_frames=args.observed_frames, observed_stride=args.observed_stride, workers=args.workers,
+            observed_frames=args.observed_frames, workers=args.workers,
             ray_address=args.ray_address, json_path=args.json, plots=plots, command=args.command_line,
         )
     except (ValueError, OSError) as error:

@@ -134,12 +134,12 @@ def test_baseline_is_isotropic_with_the_prior_bending():
 
 
 def test_observed_frames_written_by_clothgrad_simulate_give_the_simulated_result(tmp_path):
-    """`clothgrad simulate wind` frames (one file per step, 17 digits) read with stride 2 are the
+    """`clothgrad simulate wind` frames (frame_NNNN.obj, one per frame time, 17 digits) are the
     built-in observation bit for bit, so the estimate is identical."""
     assert main(["simulate", "wind", "--material", "navy-sparkle-sweat", "--steps", "8", "--out", str(tmp_path / "sim"),
                  "--no-video"]) == 0
     common = dict(fabrics=["navy-sparkle-sweat"], methods=["ours", "baseline"], settings=QUICK, progress=False)
-    read = run_material_experiment(observed_frames=tmp_path / "sim" / "frames", observed_stride=2, **common)
+    read = run_material_experiment(observed_frames=tmp_path / "sim" / "frames", **common)
     simulated = run_material_experiment(**common)
     assert read["results"]["ours"]["navy-sparkle-sweat"]["observation"].endswith("frames")
     for method in ("ours", "baseline"):
@@ -150,11 +150,11 @@ def test_observed_frames_written_by_clothgrad_simulate_give_the_simulated_result
 def test_material_command_names_the_bad_observed_file(tmp_path, capsys):
     """--observed-frames errors exit 2 and name the file: a missing frame, a wrong vertex count,
     a NaN, and a folder mixing the two naming schemes."""
-    assert main(["simulate", "basket", "--steps", "4", "--out", str(tmp_path / "basket"), "--no-video"]) == 0
-    assert main(["simulate", "wind", "--steps", "4", "--out", str(tmp_path / "wind"), "--no-video"]) == 0
+    assert main(["simulate", "basket", "--steps", "8", "--out", str(tmp_path / "basket"), "--no-video"]) == 0
+    assert main(["simulate", "wind", "--steps", "8", "--out", str(tmp_path / "wind"), "--no-video"]) == 0
     frames = tmp_path / "wind" / "frames"
     args = ["experiment", "material", "--quick", "--methods", "baseline", "--fabrics", "gray-interlock",
-            "--observed-stride", "2", "--json", str(tmp_path / "r.json")]
+            "--json", str(tmp_path / "r.json")]
     short = args + ["--frames-eval", "2", "--frames-input", "2", "--observed-frames"]
 
     def fails(argv, message):
@@ -163,11 +163,11 @@ def test_material_command_names_the_bad_observed_file(tmp_path, capsys):
         assert exit_info.value.code == 2
         assert re.search(message, capsys.readouterr().err), message
 
-    fails(args + ["--observed-frames", str(frames)], "missing frame .*frame_0005.obj")  # --quick: 6 frames = 13 files
+    fails(args + ["--observed-frames", str(frames)], "missing frame .*frame_0005.obj")  # --quick needs frames 0-6
     fails(short + [str(tmp_path / "basket" / "frames")], "frame_0000.obj: 81 vertices, the scene's cloth has 289")
-    bad = frames / "frame_0003.obj"
+    bad = frames / "frame_0002.obj"
     bad.write_text(bad.read_text().replace("\nv ", "\nv nan ", 1))
-    fails(short + [str(frames)], "frame_0003.obj:")
+    fails(short + [str(frames)], "frame_0002.obj:")
     (frames / "0000_00.obj").write_text((frames / "frame_0000.obj").read_text())
     fails(short + [str(frames)], "mixes frame files")
 

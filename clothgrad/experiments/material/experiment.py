@@ -57,7 +57,6 @@ def run_material_experiment(
     dialect: str = "arcsim",
     settings: EstimationSettings = EstimationSettings(),
     observed_frames: str | os.PathLike | None = None,
-    observed_stride: int = 1,
     workers: int | None = None,
     ray_address: str | None = None,
     json_path: str | os.PathLike | None = None,
@@ -75,8 +74,6 @@ def run_material_experiment(
         settings: Loss, horizon schedule, budgets, optimizer settings.
         observed_frames: Read the observations from OBJ frames instead of simulating them: this
             folder for one fabric, else its subfolder per fabric (``DIR/<fabric>/``).
-        observed_stride: Files per frame in those folders (2 for ``clothgrad simulate``'s
-            one-file-per-step output of the wind scene).
         workers: Run the (fabric, method) tasks on a local Ray instance of this many CPUs.
         ray_address: Run them on this Ray cluster.
         json_path: Where to write the JSON result.
@@ -97,7 +94,7 @@ def run_material_experiment(
         raise ValueError(f"dialect must be 'arcsim' or 'diffsim', got {dialect!r}")
     folders = _observation_folders(fabrics, observed_frames)
     specs = [
-        RunSpec(fabric, method, dialect, settings, folders[fabric], observed_stride)
+        RunSpec(fabric, method, dialect, settings, folders[fabric])
         for fabric in fabrics for method in methods
     ]
     serial = workers is None and ray_address is None
@@ -117,7 +114,6 @@ def run_material_experiment(
         "methods": methods,
         "settings": dataclasses.asdict(settings),
         "observed_frames": None if observed_frames is None else str(observed_frames),
-        "observed_stride": observed_stride,
         "workers": workers,
         "ray_address": ray_address,
         "command": " ".join(sys.argv) if command is None else command,

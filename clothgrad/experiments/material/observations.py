@@ -51,22 +51,20 @@ def simulate_observation(fabric: str, dialect: str, frames: int) -> Observation:
     return Observation(fabric, dialect, positions, start, material_of(sim.params), "simulated")
 
 
-def read_observation(fabric: str, dialect: str, frames: int, directory: str | os.PathLike, *, stride: int = 1) -> Observation:
+def read_observation(fabric: str, dialect: str, frames: int, directory: str | os.PathLike) -> Observation:
     """Frames 0 … ``frames`` from OBJ files (``read_observed_frames``; velocities of frame 0 start it).
 
     Args:
         fabric: The true fabric (for the metrics).
         dialect: The estimation's dialect.
         frames: Frames after frame 0.
-        directory: The folder of frame files.
-        stride: Files per frame: 1 for one file per frame (``0000_00.obj …`` as the original
-            writes them), ``frame_steps`` (2) for one file per step (``clothgrad simulate``).
+        directory: The folder of frame files, one per frame (``0000_00.obj …`` as the original
+            writes them, or ``frame_0000.obj …`` as ``clothgrad simulate`` does).
 
     Raises:
         ValueError: Naming the file (missing frame, wrong vertex count, NaN, ...).
     """
     sim = Simulator(load_scene("wind", material=fabric, dialect=dialect))
-    observed = read_observed_frames(directory, vertex_count=sim.num_vertices, frames=frames * stride + 1, dtype=sim.dtype)
-    positions = observed.positions[::stride]
-    start = State(x=positions[0].clone(), v=observed.velocities[0].clone(), step=0)
-    return Observation(fabric, dialect, positions, start, material_of(sim.params), str(Path(directory)))
+    observed = read_observed_frames(directory, vertex_count=sim.num_vertices, frames=frames + 1, dtype=sim.dtype)
+    start = State(x=observed.positions[0].clone(), v=observed.velocities[0].clone(), step=0)
+    return Observation(fabric, dialect, observed.positions, start, material_of(sim.params), str(Path(directory)))

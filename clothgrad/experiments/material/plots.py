@@ -97,7 +97,7 @@ def _strip(result: dict[str, Any], run: dict[str, Any], path: Path) -> Path:
 
     settings = EstimationSettings(**result["settings"])
     folder = None if run["observation"] == "simulated" else run["observation"]
-    spec = RunSpec(run["fabric"], run["method"], result["dialect"], settings, folder, result.get("observed_stride", 1))
+    spec = RunSpec(run["fabric"], run["method"], result["dialect"], settings, folder)
     observation = observe(spec)
     sim = Simulator(load_scene("wind", material=INITIAL_GUESS, dialect=result["dialect"]))
     params = sim.params

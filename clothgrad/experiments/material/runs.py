@@ -37,7 +37,6 @@ class RunSpec:
         dialect: ``"arcsim"`` or ``"diffsim"``.
         settings: Loss, schedule and budgets.
         observed_frames: Folder of observed OBJ frames, or ``None`` to simulate them.
-        observed_stride: Files per frame in that folder.
     """
 
     fabric: str
@@ -45,7 +44,6 @@ class RunSpec:
     dialect: str
     settings: EstimationSettings
     observed_frames: str | None = None
-    observed_stride: int = 1
 
 
 def observe(spec: RunSpec) -> Observation:
@@ -53,7 +51,7 @@ def observe(spec: RunSpec) -> Observation:
     frames = max(spec.settings.frames_eval, spec.settings.frames_input)
     if spec.observed_frames is None:
         return simulate_observation(spec.fabric, spec.dialect, frames)
-    return read_observation(spec.fabric, spec.dialect, frames, spec.observed_frames, stride=spec.observed_stride)
+    return read_observation(spec.fabric, spec.dialect, frames, spec.observed_frames)
 
 
 def run_estimation(spec: RunSpec, progress: Progress | None = None) -> dict[str, Any]:
