@@ -2,11 +2,13 @@
 stretching table from the largest vertical strain, bending = the prior.
 
 Only what a camera and an anemometer give is used: the observed positions, the known wind and
-gravity, the cloth's rest shape. The supports' reaction forces are not observed, so the density
-comes from the balance along the wind, where gravity does not act and the supports are ignored:
-``d · A · a_w = F_w``, with ``a_w`` the observed acceleration of the centre of mass along the
-wind (central differences of the frames), ``F_w`` the wind force (ARCSim's model) on the observed
-geometry and velocities, ``A`` the material area; least squares over the input frames.
+gravity, the cloth's rest shape. The supports' reaction is not observed; it is zero at the start
+(the handles sit at their targets), so the density comes from the first frame's balance along
+the wind, where gravity does not act: ``d · A · a_w = F_w``, with ``a_w = 2 (c_1 − c_0 − v_0 Δ) /
+Δ²`` the centre of mass's acceleration along the wind over the first frame (``Δ`` the frame
+time, ``v_0`` the start velocity), ``F_w`` the wind force (ARCSim's model) on the start geometry
+and velocities, ``A`` the material area. Where that is not positive (the cloth moved against
+the wind), the estimate is not physical and the prior's density is kept.
 
 Stretching: the cloth hangs under its weight ``M g``, carried across its width ``W``; the mean
 tension over the height of a uniformly loaded hanging sheet is ``M g / (2 W)``. With the largest
@@ -26,7 +28,7 @@ from clothgrad.forces.wind import wind_forces
 
 
 def physical_estimate(sim: Simulator, observation: Observation, prior: Params, frames_input: int) -> dict[str, torch.Tensor]:
-    """The baseline's material from frames 0 … ``frames_input`` (at least 2).
+    """The baseline's material from frames 0 … ``frames_input`` (at least 1).
 
     Args:
         sim: A simulator of the scene (its rest shape, wind and gravity are used).
@@ -37,32 +39,30 @@ def physical_estimate(sim: Simulator, observation: Observation, prior: Params, f
     Returns:
         ``{"density" [] kg/m², "stretching" [6, 4] N/m, "bending" [3, 5] N·m}``.
     """
-    if frames_input < 2:
-        raise ValueError(f"physical_estimate: needs at least 2 input frames, got {frames_input}")
+    if frames_input < 1:
+        raise ValueError(f"physical_estimate: needs at least 1 input frame, got {frames_input}")
     model, params = sim.model, sim.params
     frame_time = sim.dt * sim.scene.frame_steps
     x = observation.positions[: frames_input + 1].to(sim.dtype)
     vertex_area = model.vertex_area
     area = vertex_area.sum()
-    centre = (vertex_area[None, :, None] * x).sum(dim=1) / area
-    acceleration = (centre[2:] - 2 * centre[1:-1] + centre[:-2]) / frame_time**2
-    velocity = (x[2:] - x[:-2]) / (2 * frame_time)
+    centre = (vertex_area[:, None] * x[:2]).sum(dim=1) / area  # [2, 3]
+    start_velocity = (vertex_area[:, None] * observation.start.v).sum(dim=0) / area
+    acceleration = 2 * (centre[1] - centre[0] - start_velocity * frame_time) / frame_time**2
+    force, _ = wind_forces(
+        x[0], observation.start.v, model.face_indices_i32, model.face_area, params.wind_velocity,
+        params.wind_density, params.wind_drag, with_jacobian=False,
+    )
     direction = params.wind_velocity / params.wind_velocity.norm()
-    force = torch.stack([
-        wind_forces(
-            x[t + 1], velocity[t], model.face_indices_i32, model.face_area, params.wind_velocity,
-            params.wind_density, params.wind_drag, with_jacobian=False,
-        )[0].sum(dim=(0, 1))
-        for t in range(frames_input - 1)
-    ])
-    along_force, along_acceleration = force @ direction, acceleration @ direction
-    density = (along_force * along_acceleration).sum() / (area * (along_acceleration**2).sum())
+    density = (force.sum(dim=(0, 1)) @ direction) / (area * (acceleration @ direction))
+    if not density > 0:
+        density = prior.density
 
     strain = _largest_vertical_strain(sim, x)
     uv, _ = model.mesh.material_coordinates()
     vertical = _vertical_axis(sim, x[0])
     width = float(uv[:, 1 - vertical].max() - uv[:, 1 - vertical].min())
-    weight = density.abs() * area * params.gravity.norm()
+    weight = density * area * params.gravity.norm()
     table_value = weight / (4 * width * strain)
     stretching = table_value * torch.tensor([1.0, 0.0, 1.0, 1.0], dtype=sim.dtype).expand(6, 4)
     return {"density": density.detach(), "stretching": stretching.detach().clone(), "bending": prior.bending.detach().clone()}

@@ -18,6 +18,7 @@ replaces the paper's per-fabric tuning of the learning rate by one setting for a
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -25,7 +26,7 @@ from typing import Any
 
 import torch
 
-from clothgrad import Simulator
+from clothgrad import SimulationError, Simulator
 from clothgrad.experiments.material.observations import Observation
 from clothgrad.experiments.material.parametrization import PARAMETER_COUNT, LogMaterial
 
@@ -99,6 +100,7 @@ class EstimationRun:
         history: One entry per iteration: ``iteration``, ``horizon`` (frames), ``loss`` [m²] at
             the iteration's start point, ``density`` kg/m², ``stretching`` [6][4] N/m,
             ``bending`` [3][5] N·m (that point's material), ``wall_s`` (cumulative, s),
+            ``failure`` (only where the simulation blew up; ``loss`` is then ``None``),
             ``rollouts`` and ``steps`` (cumulative simulations and simulated steps).
         wall_s: Wall time of all iterations [s].
         cpu_s: CPU time of this process during them [s] (on a shared machine, what the run
@@ -137,9 +139,9 @@ class HorizonLoss:
     def __call__(self, theta: torch.Tensor, horizon: int) -> torch.Tensor:
         """Mean squared vertex distance [m²] over frames 1 … ``horizon`` (differentiable in θ)."""
         steps = horizon * self.frame_steps
-        xs = self.sim.rollout(steps, state=self.observation.start, params=self.material.params(theta))
         self.rollouts += 1
         self.steps += steps
+        xs = self.sim.rollout(steps, state=self.observation.start, params=self.material.params(theta))
         simulated = xs[self.frame_steps :: self.frame_steps]
         return (simulated - self.observation.positions[1 : horizon + 1]).square().sum(-1).mean()
 
@@ -150,9 +152,10 @@ Progress = Callable[[dict[str, Any]], None]
 def estimate_sgd(loss: HorizonLoss, settings: EstimationSettings, progress: Progress | None = None) -> EstimationRun:
     """Ours: SGD with momentum on the simulator's gradient, bold-driver learning rate.
 
-    An iteration whose loss is higher than the last accepted one's is rejected: ``θ`` goes back
-    to that point (whose gradient is kept), the learning rate is cut and the momentum forgotten.
-    The estimate is the last accepted point.
+    An iteration whose loss is higher than the last accepted one's, or whose simulation blew up
+    (``SimulationError``; its loss is recorded as ``None`` with the error), is rejected: ``θ``
+    goes back to that point (whose gradient is kept), the learning rate is cut and the momentum
+    forgotten. The estimate is the last accepted point.
     """
     theta = loss.material.zeros().requires_grad_(True)
     optimizer = torch.optim.SGD([theta], lr=settings.learning_rate, momentum=settings.momentum)
@@ -163,10 +166,17 @@ def estimate_sgd(loss: HorizonLoss, settings: EstimationSettings, progress: Prog
     while True:
         horizon = schedule.horizon
         optimizer.zero_grad()
-        value = loss(theta, horizon)
-        (value / settings.loss_unit).backward()
-        current = float(value.detach())
-        _record(run, loss, theta, horizon, current, clock)
+        try:
+            value = loss(theta, horizon)
+            (value / settings.loss_unit).backward()
+            current = float(value.detach())
+        except SimulationError as error:
+            if accepted is None:
+                raise
+            current = math.inf  # a step into a blow-up is rejected like any other uphill step
+            _record(run, loss, theta, horizon, None, clock, failure=str(error))
+        else:
+            _record(run, loss, theta, horizon, current, clock)
         if accepted is not None and current > accepted[2]:
             with torch.no_grad():
                 theta.copy_(accepted[0])
@@ -270,7 +280,8 @@ class _Schedule:
         return False
 
 
-def _record(run: EstimationRun, loss: HorizonLoss, theta: torch.Tensor, horizon: int, value: float, clock: float) -> None:
+def _record(run: EstimationRun, loss: HorizonLoss, theta: torch.Tensor, horizon: int, value: float | None, clock: float,
+            failure: str | None = None) -> None:
     material = loss.material.material(theta)
     steps = horizon * loss.frame_steps
     run.horizon_steps += steps
@@ -285,6 +296,7 @@ def _record(run: EstimationRun, loss: HorizonLoss, theta: torch.Tensor, horizon:
         "wall_s": time.perf_counter() - clock,
         "rollouts": loss.rollouts,
         "steps": loss.steps,
+        **({"failure": failure} if failure else {}),
     })
 
 

@@ -13,17 +13,9 @@ from typing import Any
 
 from clothgrad.benchmarks.environment import format_columns, library_versions, machine_info, write_json
 from clothgrad.experiments.material.estimators import EstimationSettings
-from clothgrad.experiments.material.metrics import PARAMETER_METRICS
-from clothgrad.experiments.material.runs import METHODS, RunSpec, run_estimation
+from clothgrad.experiments.material.runs import METHODS, RUN_METRICS, RunSpec, run_estimation
 from clothgrad.experiments.sweep import run_tasks
 from clothgrad.materials import FABRICS
-
-SUMMARY_METRICS: tuple[str, ...] = (
-    *PARAMETER_METRICS, "simulation_error", "runtime_per_step_per_iter", "runtime_per_simulated_step", "cpu_per_step_per_iter",
-    "iterations",
-    "rollouts",
-)
-"""The metrics summarized as [mean, std] over fabrics (std: population, as ± in the paper)."""
 
 PAPER_TABLE_2: dict[str, dict[str, list[float] | None]] = {
     "baseline": {"runtime_per_step_per_iter": None, "density_error": [0.68, 0.46],
@@ -132,13 +124,15 @@ def run_material_experiment(
 
 
 def summarize(results: dict[str, dict[str, dict[str, Any]]]) -> dict[str, dict[str, list[float] | None]]:
-    """``{method: {metric: [mean, std] over fabrics, or None where it does not apply}}``."""
+    """``{method: {metric: [mean, std] over fabrics (std: population, as the paper's ±), or None
+    where it does not apply}}``; failed runs (``"error"``) are left out and counted in ``failed``."""
     summary = {}
     for method, per_fabric in results.items():
         summary[method] = {}
-        for metric in SUMMARY_METRICS:
+        for metric in RUN_METRICS:
             values = [r[metric] for r in per_fabric.values() if r.get(metric) is not None]
             summary[method][metric] = [statistics.fmean(values), statistics.pstdev(values)] if values else None
+        summary[method]["failed"] = sorted(fabric for fabric, r in per_fabric.items() if "error" in r)
     return summary
 
 
@@ -170,6 +164,9 @@ def format_table(result: dict[str, Any]) -> str:
     ]
     for method in order:
         for fabric, r in result["results"][method].items():
+            if "error" in r:
+                lines.append(f"  {method:8s} {fabric:20s} failed: {r['error']}")
+                continue
             runtime = "-" if r["runtime_per_step_per_iter"] is None else f"{r['runtime_per_step_per_iter']:.4f}"
             if r.get("cpu_per_step_per_iter") is not None:
                 runtime += f" {r['cpu_per_step_per_iter']:.4f}"

@@ -41,7 +41,8 @@ def plot_material_experiment(result: dict[str, Any], folder: str | os.PathLike) 
         if method == "baseline":
             continue
         for fabric, run in per_fabric.items():
-            paths.append(_strip(result, run, folder / f"strip_{method}_{fabric}.png"))
+            if "error" not in run:
+                paths.append(_strip(result, run, folder / f"strip_{method}_{fabric}.png"))
     return paths
 
 
@@ -52,7 +53,9 @@ def _loss_curves(result: dict[str, Any], path: Path) -> Path:
     figure, axes = plt.subplots(1, max(1, len(methods)), figsize=(6 * max(1, len(methods)), 4.2), squeeze=False)
     for ax, method in zip(axes[0], methods):
         for fabric, run in result["results"][method].items():
-            losses = [entry["loss"] for entry in run["history"]]
+            if "error" in run:
+                continue
+            losses = [np.nan if entry["loss"] is None else entry["loss"] for entry in run["history"]]
             ax.semilogy(np.sqrt(losses), lw=1, label=fabric)
         ax.set_title(f"{method}: loss over the growing horizon")
         ax.set_xlabel("iteration")
@@ -74,7 +77,8 @@ def _error_bars(result: dict[str, Any], path: Path) -> Path:
     positions = np.arange(len(fabrics))
     for ax, (key, title) in zip(np.atleast_1d(axes), _ERRORS):
         for i, method in enumerate(methods):
-            values = [max(_ERROR_FLOOR, 100 * result["results"][method][fabric][key]) for fabric in fabrics]
+            values = [result["results"][method][fabric][key] for fabric in fabrics]
+            values = [np.nan if v is None else max(_ERROR_FLOOR, 100 * v) for v in values]
             ax.bar(positions + (i - (len(methods) - 1) / 2) * width, values, width, label=method)
         ax.set_yscale("log")
         ax.set_ylim(bottom=_ERROR_FLOOR)

@@ -9,11 +9,11 @@ from typing import Any
 
 import torch
 
-from clothgrad import Simulator, load_scene
+from clothgrad import SimulationError, Simulator, load_scene
 from clothgrad.experiments.material.baseline import physical_estimate
 from clothgrad.experiments.material.estimators import ESTIMATORS, EstimationSettings, HorizonLoss, Progress
 from clothgrad.experiments.observed import simulation_error
-from clothgrad.experiments.material.metrics import parameter_errors, trajectory_error
+from clothgrad.experiments.material.metrics import PARAMETER_METRICS, parameter_errors, trajectory_error
 from clothgrad.experiments.material.observations import Observation, read_observation, simulate_observation
 from clothgrad.experiments.material.parametrization import LogMaterial
 
@@ -22,6 +22,12 @@ METHODS: tuple[str, ...] = ("ours", "lbfgs_fd", "baseline")
 
 INITIAL_GUESS = "init_mat"
 """The original's initial guess (the mean of 8 fabrics; README §1.4), as the scene's material."""
+
+RUN_METRICS: tuple[str, ...] = (
+    *PARAMETER_METRICS, "simulation_error", "runtime_per_step_per_iter", "runtime_per_simulated_step",
+    "cpu_per_step_per_iter", "iterations", "rollouts",
+)
+"""The numbers of one run that the summary averages over fabrics."""
 
 CLOTH_SIZE = 1.0
 """``L`` of eq. 23 [m]: the wind cloth is 1 m × 1 m."""
@@ -58,6 +64,8 @@ def run_estimation(spec: RunSpec, progress: Progress | None = None) -> dict[str,
     """Observe, estimate, evaluate: one (fabric, method) result.
 
     Runs with one torch thread (restored afterwards), so a run gives the same bits in any process.
+    A simulation that blows up where no optimizer step can be rejected (the start, a finite
+    difference, the evaluation) ends the run with ``"error"`` and every metric ``None``.
 
     Returns:
         ``{"fabric", "method", "dialect", the five parameter errors, "simulation_error",
@@ -73,6 +81,9 @@ def run_estimation(spec: RunSpec, progress: Progress | None = None) -> dict[str,
     torch.set_num_threads(1)
     try:
         return _run(spec, progress)
+    except SimulationError as error:  # one failed run must not end a sweep: it is reported
+        return {"fabric": spec.fabric, "method": spec.method, "dialect": spec.dialect,
+                **{metric: None for metric in RUN_METRICS}, "error": str(error)}
     finally:
         torch.set_num_threads(threads)
 
