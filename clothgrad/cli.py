@@ -313,8 +313,9 @@ def _add_experiment_material(experiments: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--fabrics", nargs="+", choices=FABRICS, default=None,
                         help="true fabrics (default: all 10; --quick: gray-interlock)")
-    parser.add_argument("--methods", nargs="+", choices=("ours", "lbfgs_fd", "baseline"),
-                        default=["ours", "lbfgs_fd", "baseline"])
+    parser.add_argument("--methods", nargs="+", choices=("ours", "lbfgs_fd", "baseline", "ours_lbfgs"),
+                        default=["ours", "lbfgs_fd", "baseline"],
+                        help="the paper's three (default), and ours_lbfgs: L-BFGS on the simulator's gradients")
     parser.add_argument("--dialect", choices=("arcsim", "diffsim"), default="arcsim")
     parser.add_argument("--observed-frames", type=Path, default=None, metavar="DIR",
                         help="read observations from 0000_00.obj, 0001_00.obj, ... (or frame_0000.obj, ...) "
@@ -322,7 +323,7 @@ def _add_experiment_material(experiments: argparse._SubParsersAction) -> None:
     parser.add_argument("--frames-input", type=_positive_int, default=None, help="input frames (default 25; --quick 3)")
     parser.add_argument("--frames-eval", type=_positive_int, default=None, help="evaluated frames (default 50; --quick 6)")
     parser.add_argument("--max-iterations", type=_positive_int, default=None,
-                        help="iterations per run, every method (default 100; --quick 6)")
+                        help="iterations per run, every method (default 150; --quick 6)")
     parser.add_argument("--max-rollouts", type=_positive_int, default=None, help="simulations per run (default: no limit)")
     parser.add_argument("--loss-threshold", type=float, default=None,
                         help="add a frame to the horizon below this loss [m^2] (default 1e-5)")

@@ -21,7 +21,7 @@ from clothgrad.experiments.material.baseline import physical_estimate
 from clothgrad.experiments.material.estimators import HorizonLoss, _central_differences
 from clothgrad.experiments.material.metrics import parameter_errors, relative_error, trajectory_error
 from clothgrad.experiments.material.observations import simulate_observation
-from clothgrad.experiments.material.parametrization import LogMaterial
+from clothgrad.experiments.material.parametrization import AsinhMaterial
 from clothgrad.experiments.material.runs import INITIAL_GUESS, RunSpec, run_estimation
 
 QUICK = EstimationSettings(frames_input=3, frames_eval=4, max_iterations=5, loss_threshold=1e-3)
@@ -70,21 +70,27 @@ def test_trajectory_error_by_hand():
         trajectory_error(simulated[:1], observed[:1])
 
 
-def test_log_parametrization_starts_at_the_initial_guess_and_rejects_zero_entries():
-    """θ = 0 is the initial guess in SI; θ_i = log 2 doubles entry i only; a zero entry cannot be scaled."""
+def test_asinh_parametrization_is_a_log_scale_that_can_cross_zero():
+    """θ = 0 is the initial guess; θ_0 = log 2 doubles the density (a log scale); a coupling
+    entry changes sign along θ; ``theta`` inverts ``params``; a non-positive modulus is refused."""
     sim = cg.Simulator(cg.load_scene("wind", material=INITIAL_GUESS))
-    material = LogMaterial(sim.params)
-    assert torch.equal(material.params(material.zeros()).stretching, sim.params.stretching)
+    material = AsinhMaterial(sim.params)
+    start = material.params(material.zeros())
+    torch.testing.assert_close(start.stretching, sim.params.stretching, rtol=1e-14, atol=0)
     theta = material.zeros()
-    theta[1 + 4 * 2 + 3] = math.log(2.0)  # stretching[2, 3]
-    doubled = material.params(theta)
-    torch.testing.assert_close(doubled.stretching[2, 3], 2 * sim.params.stretching[2, 3])
-    assert torch.equal(doubled.density, sim.params.density) and torch.equal(doubled.bending, sim.params.bending)
-    params = sim.params
-    params.bending = params.bending.clone()
-    params.bending[0, 0] = 0.0
-    with pytest.raises(ValueError, match="zero entries \\[25\\]"):
-        LogMaterial(params)
+    theta[0] = math.log(2.0)
+    torch.testing.assert_close(material.params(theta).density, 2 * sim.params.density, rtol=1e-11, atol=0)
+    k1 = 1 + 1  # stretching[0, 1], the linear coupling: positive in the initial guess
+    theta = material.zeros()
+    theta[k1] = -1.0
+    assert sim.params.stretching[0, 1] > 0 > material.params(theta).stretching[0, 1]
+    theta = torch.linspace(-1, 1, 40, dtype=torch.float64)
+    torch.testing.assert_close(material.theta(material.params(theta)), theta, rtol=0, atol=1e-12)
+    for name, index, entry in (("bending", (1, 2), 25 + 7), ("stretching", (3, 2), 1 + 14)):
+        params = sim.params
+        getattr(params, name)[index] = 0.0
+        with pytest.raises(ValueError, match=f"entries \\[{entry}\\]"):
+            AsinhMaterial(params)
 
 
 def test_finite_differences_match_the_simulators_gradient():
@@ -92,7 +98,7 @@ def test_finite_differences_match_the_simulators_gradient():
     smooth motion; relative difference ≤ 1e-5 of the gradient's norm: step 1e-4 in θ)."""
     observation = simulate_observation("tango-red-jet-set", "arcsim", 2)
     sim = cg.Simulator(cg.load_scene("wind", material=INITIAL_GUESS))
-    loss = HorizonLoss(sim, observation, LogMaterial(sim.params))
+    loss = HorizonLoss(sim, observation, AsinhMaterial(sim.params))
     theta = loss.material.zeros().requires_grad_(True)
     value = loss(theta, 2)
     value.backward()

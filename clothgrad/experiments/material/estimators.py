@@ -7,7 +7,7 @@ simulated and the observed frames 1 … h, everything simulated from the observe
 The horizon starts at one frame and grows by one whenever the loss falls below
 ``loss_threshold``, or stops falling (less than ``plateau_decrease`` relative decrease over
 ``plateau_iterations`` iterations), until it covers all input frames. The optimizers work on
-``θ`` of :class:`~clothgrad.experiments.material.parametrization.LogMaterial` and see the loss in
+``θ`` of :class:`~clothgrad.experiments.material.parametrization.AsinhMaterial` and see the loss in
 units of ``loss_unit`` (a unit, not a change of the physics).
 
 Ours adapts its learning rate by the "bold driver" rule (Battiti 1989): ×``lr_increase`` after an
@@ -18,17 +18,18 @@ replaces the paper's per-fabric tuning of the learning rate by one setting for a
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import torch
 
 from clothgrad import SimulationError, Simulator
 from clothgrad.experiments.material.observations import Observation
-from clothgrad.experiments.material.parametrization import PARAMETER_COUNT, LogMaterial
+from clothgrad.experiments.material.parametrization import PARAMETER_COUNT, AsinhMaterial
 
 
 @dataclass(frozen=True)
@@ -56,7 +57,7 @@ class EstimationSettings:
 
     frames_input: int = 25
     frames_eval: int = 50
-    max_iterations: int = 100
+    max_iterations: int = 150
     max_rollouts: int | None = None
     loss_threshold: float = 1e-5
     plateau_iterations: int = 3
@@ -130,7 +131,7 @@ class HorizonLoss:
         material: The parametrization.
     """
 
-    def __init__(self, sim: Simulator, observation: Observation, material: LogMaterial):
+    def __init__(self, sim: Simulator, observation: Observation, material: AsinhMaterial):
         self.sim, self.observation, self.material = sim, observation, material
         self.frame_steps = sim.scene.frame_steps
         self.rollouts = 0
@@ -200,13 +201,20 @@ def estimate_sgd(loss: HorizonLoss, settings: EstimationSettings, progress: Prog
     return run
 
 
-def estimate_lbfgs_fd(loss: HorizonLoss, settings: EstimationSettings, progress: Progress | None = None) -> EstimationRun:
-    """L-BFGS (``torch.optim.LBFGS``, strong Wolfe) on central-difference gradients of the loss.
+def estimate_lbfgs(
+    loss: HorizonLoss, settings: EstimationSettings, progress: Progress | None = None, *,
+    gradient: Literal["fd", "autograd"] = "fd",
+) -> EstimationRun:
+    """L-BFGS (``torch.optim.LBFGS``, strong Wolfe) on the loss.
 
-    Each loss evaluation costs 2 · 40 + 1 simulations (no autograd); the L-BFGS memory starts
-    afresh with each new horizon (a new loss).
+    With ``gradient="fd"`` (the baseline of Wang et al.) each loss evaluation costs 2 · 40 + 1
+    simulations by central differences (no autograd); with ``"autograd"`` one simulation and its
+    backward pass (the simulator's exact gradient). The L-BFGS memory starts afresh with each new
+    horizon (a new loss).
     """
-    theta = loss.material.zeros()
+    if gradient not in ("fd", "autograd"):
+        raise ValueError(f"gradient must be 'fd' or 'autograd', got {gradient!r}")
+    theta = loss.material.zeros().requires_grad_(gradient == "autograd")
     schedule = _Schedule(settings)
     run = EstimationRun(theta=theta)
     clock, cpu = time.perf_counter(), time.process_time()
@@ -223,8 +231,13 @@ def estimate_lbfgs_fd(loss: HorizonLoss, settings: EstimationSettings, progress:
         first: list[float] = []
 
         def closure() -> torch.Tensor:
-            value, gradient = _central_differences(loss, theta.detach(), horizon, settings.fd_step)
-            theta.grad = gradient / settings.loss_unit
+            if gradient == "fd":
+                value, grad = _central_differences(loss, theta.detach(), horizon, settings.fd_step)
+            else:
+                with torch.enable_grad():
+                    loss_value = loss(theta, horizon)
+                    value, (grad,) = float(loss_value.detach()), torch.autograd.grad(loss_value, theta)
+            theta.grad = grad / settings.loss_unit
             first.append(value)
             return torch.tensor(value / settings.loss_unit, dtype=theta.dtype)
 
@@ -300,5 +313,9 @@ def _record(run: EstimationRun, loss: HorizonLoss, theta: torch.Tensor, horizon:
     })
 
 
-ESTIMATORS: dict[str, Callable[..., EstimationRun]] = {"ours": estimate_sgd, "lbfgs_fd": estimate_lbfgs_fd}
+ESTIMATORS: dict[str, Callable[..., EstimationRun]] = {
+    "ours": estimate_sgd,
+    "lbfgs_fd": functools.partial(estimate_lbfgs, gradient="fd"),
+    "ours_lbfgs": functools.partial(estimate_lbfgs, gradient="autograd"),
+}
 """The iterative methods by name."""

@@ -13,7 +13,7 @@ from typing import Any
 
 from clothgrad.benchmarks.environment import format_columns, library_versions, machine_info, write_json
 from clothgrad.experiments.material.estimators import EstimationSettings
-from clothgrad.experiments.material.runs import METHODS, RUN_METRICS, RunSpec, run_estimation
+from clothgrad.experiments.material.runs import METHODS, PAPER_METHODS, RUN_METRICS, RunSpec, run_estimation
 from clothgrad.experiments.sweep import run_tasks
 from clothgrad.materials import FABRICS
 
@@ -44,7 +44,7 @@ _TABLE_COLUMNS = (
 
 def run_material_experiment(
     fabrics: Sequence[str] = FABRICS,
-    methods: Sequence[str] = METHODS,
+    methods: Sequence[str] = PAPER_METHODS,
     *,
     dialect: str = "arcsim",
     settings: EstimationSettings = EstimationSettings(),
@@ -60,7 +60,8 @@ def run_material_experiment(
 
     Args:
         fabrics: True fabrics (``clothgrad.materials.FABRICS`` names).
-        methods: Of ``"ours"``, ``"lbfgs_fd"``, ``"baseline"``.
+        methods: Of ``"ours"``, ``"lbfgs_fd"``, ``"baseline"`` (the paper's, default) and
+            ``"ours_lbfgs"`` (L-BFGS on the simulator's gradients).
         dialect: ``"arcsim"`` or ``"diffsim"`` (the simulator conventions of observation and
             estimation; the initial guess is the same physical material in both).
         settings: Loss, horizon schedule, budgets, optimizer settings.
@@ -151,7 +152,7 @@ def format_table(result: dict[str, Any]) -> str:
             for method in methods if method in summary
         ]
 
-    order = [m for m in ("baseline", "lbfgs_fd", "ours") if m in result["summary"]]
+    order = [m for m in ("baseline", "lbfgs_fd", "ours", "ours_lbfgs") if m in result["summary"]]
     source = "simulated observations" if result["observed_frames"] is None else f"observed frames {result['observed_frames']}"
     lines = [
         f"clothgrad ({result['dialect']} dialect, {len(result['fabrics'])} fabric(s), {source}; this machine):",

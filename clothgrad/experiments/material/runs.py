@@ -15,10 +15,14 @@ from clothgrad.experiments.material.estimators import ESTIMATORS, EstimationSett
 from clothgrad.experiments.observed import simulation_error
 from clothgrad.experiments.material.metrics import PARAMETER_METRICS, parameter_errors, trajectory_error
 from clothgrad.experiments.material.observations import Observation, read_observation, simulate_observation
-from clothgrad.experiments.material.parametrization import LogMaterial
+from clothgrad.experiments.material.parametrization import AsinhMaterial
 
-METHODS: tuple[str, ...] = ("ours", "lbfgs_fd", "baseline")
-"""The methods: gradients through the simulator, finite-difference L-BFGS, the physical estimate."""
+METHODS: tuple[str, ...] = ("ours", "lbfgs_fd", "baseline", "ours_lbfgs")
+"""The methods: SGD on gradients through the simulator (the paper's), finite-difference L-BFGS,
+the physical estimate, and L-BFGS on the simulator's gradients (beyond the paper)."""
+
+PAPER_METHODS: tuple[str, ...] = ("ours", "lbfgs_fd", "baseline")
+"""The paper's three methods (the default)."""
 
 INITIAL_GUESS = "init_mat"
 """The original's initial guess (the mean of 8 fabrics; README §1.4), as the scene's material."""
@@ -92,7 +96,7 @@ def _run(spec: RunSpec, progress: Progress | None) -> dict[str, Any]:
     settings = spec.settings
     observation = observe(spec)
     sim = Simulator(load_scene("wind", material=INITIAL_GUESS, dialect=spec.dialect))
-    material = LogMaterial(sim.params)
+    material = AsinhMaterial(sim.params)
     clock = time.perf_counter()
     if spec.method == "baseline":
         estimate = physical_estimate(sim, observation, sim.params, settings.frames_input)
@@ -126,7 +130,7 @@ def _run(spec: RunSpec, progress: Progress | None) -> dict[str, Any]:
     return result
 
 
-def _evaluation(sim: Simulator, observation: Observation, material: LogMaterial, estimate: dict[str, torch.Tensor],
+def _evaluation(sim: Simulator, observation: Observation, material: AsinhMaterial, estimate: dict[str, torch.Tensor],
                 frames: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The estimate's simulated and the observed frames 0 … frames [m], [frames + 1, V, 3]."""
     params = material.params(material.zeros())
