@@ -18,7 +18,7 @@ import clothgrad as cg
 from clothgrad.cli import main
 from clothgrad.experiments.material import EstimationSettings, run_material_experiment
 from clothgrad.experiments.material.baseline import physical_estimate
-from clothgrad.experiments.material.estimators import HorizonLoss, _central_differences
+from clothgrad.experiments.material.estimators import HorizonLoss, _central_differences, estimate_sgd
 from clothgrad.experiments.material.metrics import parameter_errors, relative_error, trajectory_error
 from clothgrad.experiments.material.observations import simulate_observation
 from clothgrad.experiments.material.parametrization import AsinhMaterial
@@ -193,3 +193,39 @@ def test_ray_sweep_equals_the_serial_run(tmp_path):
     assert set(ray_result["summary"]["ours"]) >= {"density_error", "simulation_error", "runtime_per_step_per_iter"}
     assert (tmp_path / "ray_plots" / "errors.png").is_file() and (tmp_path / "ray_plots" / "loss_curves.png").is_file()
     assert (tmp_path / "ray_plots" / "strip_ours_gray-interlock.png").is_file()
+
+
+class _QuadraticLoss:
+    """A stand-in for HorizonLoss: ``(θ − θ*)ᵀ D (θ − θ*)`` [m²] with the simulator-free
+    interface the optimizers use; call ``blow_up_at`` raises ``SimulationError`` instead."""
+
+    frame_steps = 2
+
+    def __init__(self, blow_up_at: int | None = None):
+        sim = cg.Simulator(cg.load_scene("wind", material=INITIAL_GUESS))
+        self.material = AsinhMaterial(sim.params)
+        self.target = torch.linspace(-0.3, 0.3, 40, dtype=torch.float64)
+        self.weights = torch.logspace(-6, -5, 40, dtype=torch.float64)
+        self.rollouts = self.steps = 0
+        self.blow_up_at = blow_up_at
+
+    def __call__(self, theta, horizon):
+        self.rollouts += 1
+        self.steps += horizon * self.frame_steps
+        if self.rollouts == self.blow_up_at:
+            raise cg.SimulationError(3, "runaway velocity")
+        return (self.weights * (theta - self.target) ** 2).sum()
+
+
+def test_sgd_rejects_uphill_steps_and_blow_ups():
+    """Ours on a quadratic: the accepted losses never rise, a blow-up is recorded as a rejected
+    iteration (loss None, the error kept), and the estimate is the best accepted point."""
+    settings = EstimationSettings(frames_input=1, max_iterations=40, learning_rate=2.0)
+    run = estimate_sgd(_QuadraticLoss(blow_up_at=5), settings)
+    failed = [entry for entry in run.history if entry["loss"] is None]
+    assert len(failed) == 1 and "runaway velocity" in failed[0]["failure"] and failed[0]["iteration"] == 4
+    best = min(entry["loss"] for entry in run.history if entry["loss"] is not None)
+    final = float(_QuadraticLoss()(run.theta, 1))
+    assert final == best < 0.5 * run.history[0]["loss"]
+    with pytest.raises(cg.SimulationError):
+        estimate_sgd(_QuadraticLoss(blow_up_at=1), settings)

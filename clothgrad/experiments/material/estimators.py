@@ -181,7 +181,7 @@ def estimate_sgd(loss: HorizonLoss, settings: EstimationSettings, progress: Prog
         if accepted is not None and current > accepted[2]:
             with torch.no_grad():
                 theta.copy_(accepted[0])
-                theta.grad.copy_(accepted[1])
+            theta.grad = accepted[1].clone()
             optimizer.state[theta].pop("momentum_buffer", None)
             factor = settings.lr_decrease
         else:
