@@ -1,6 +1,7 @@
-"""The two optimizers of material estimation: ours (SGD with momentum on gradients through the
-simulator) and L-BFGS on central finite differences, with the same loss, horizon schedule and
-budget (DESIGN §4, paper §4.2).
+"""The optimizers of material estimation: ours (SGD with momentum on gradients through the
+simulator, the paper's), L-BFGS on central finite differences (the paper's baseline of Wang et
+al.) and L-BFGS on the simulator's gradients, all with the same loss, horizon schedule and budget
+(paper §4.2).
 
 The loss of a horizon of ``h`` frames is the mean squared vertex distance [m²] between the
 simulated and the observed frames 1 … h, everything simulated from the observed start state.
@@ -11,8 +12,8 @@ The horizon starts at one frame and grows by one whenever the loss falls below
 units of ``loss_unit`` (a unit, not a change of the physics).
 
 Ours adapts its learning rate by the "bold driver" rule (Battiti 1989): ×``lr_increase`` after an
-iteration that lowered the loss, ×``lr_decrease`` (and the momentum forgotten) after one that
-raised it; a new horizon is a new loss, so no comparison is made across a horizon change. This
+iteration that lowered the loss; an iteration that raised it (or blew up) is undone, with
+×``lr_decrease`` and the momentum forgotten; a new horizon is a new loss, so no comparison is made across a horizon change. This
 replaces the paper's per-fabric tuning of the learning rate by one setting for all fabrics.
 """
 
