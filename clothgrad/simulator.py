@@ -19,6 +19,7 @@ from clothgrad.response.impact_zones import ResponseSettings, resolve_impacts
 from clothgrad.model import Model
 from clothgrad.scene.spec import Scene
 from clothgrad.solver.implicit_euler import StepInputs, implicit_euler_step
+from clothgrad.solver.linear import LinearSolver
 from clothgrad.state import PARAM_SHAPES, Params, State
 from clothgrad.validation import check_tensor
 
@@ -83,6 +84,7 @@ class Simulator:
         self.collision_backward = collision_backward
         self.contact_gradients = contact_gradients
         self.model = Model(scene, dtype=dtype, device=self.device)
+        self._linear_solver = LinearSolver()
         self.collisions_enabled = "collision" not in scene.disable
         self._detector = ImpactDetector(self.model.primitives) if self.collisions_enabled else None
         self._response = ResponseSettings(
@@ -293,13 +295,21 @@ class Simulator:
             obstacle_positions=obstacle_start,
             obstacle_velocities=obstacle_velocity,
             contact_gradients=self.contact_gradients == "full",
+            linear_solver=self._linear_solver,
         )
         clock = time.perf_counter()
         try:
             x, v = implicit_euler_step(self.model, state.x, state.v, params, inputs)
         except FloatingPointError as error:
             raise SimulationError(n, str(error)) from error
-        record = {"physics_seconds": time.perf_counter() - clock}
+        solve = self._linear_solver.last_report
+        record = {
+            "physics_seconds": time.perf_counter() - clock,
+            "linear_solver": solve.method if solve.reason is None else f"{solve.method} ({solve.reason})",
+            "analysis_seconds": solve.analysis_seconds,
+            "factorization_seconds": solve.factorization_seconds,
+            "solve_seconds": solve.solve_seconds,
+        }
         self._check_blow_up(n, x, v)
         if self._detector is not None:
             x, v = self._respond(state, x, v, params, obstacle_start, obstacle_end, record)
@@ -367,8 +377,13 @@ class Simulator:
             did not change since the previous pass keeps its solution), ``rigid_zones``
             (distinct cloth vertices moved rigidly, for zones whose QP is too large or infeasible,
             or frozen at their start positions, for zones that did not settle), ``proximity_pairs`` (pairs within the repulsion
-            thickness at the start of the step), and wall times [s]: ``physics_seconds`` (implicit step),
-            ``detection_seconds`` (broad + narrow phase), ``qp_seconds`` (zone QPs).
+            thickness at the start of the step), ``linear_solver`` (how the implicit matrix was
+            factorized: ``"cholesky"``, CHOLMOD's supernodal Cholesky, or ``"lu (<reason>)"``,
+            SuperLU where the matrix is not symmetric positive definite), and wall times [s]:
+            ``physics_seconds`` (implicit step: assembly, factorization and solve),
+            ``analysis_seconds`` (symbolic analysis of a new block pattern, 0 when reused),
+            ``factorization_seconds`` (numeric factorization), ``solve_seconds`` (triangular
+            solves), ``detection_seconds`` (broad + narrow phase), ``qp_seconds`` (zone QPs).
         """
         steps = sorted(self._stats)
         return {key: [copy.copy(self._stats[n].get(key, _NO_COLLISIONS.get(key))) for n in steps] for key in _STAT_KEYS}
@@ -412,7 +427,8 @@ class Simulator:
 
 
 _STAT_KEYS = ("impacts", "zones", "zone_iterations", "qp_sizes", "rigid_zones", "proximity_pairs",
-              "physics_seconds", "detection_seconds", "qp_seconds")
+              "linear_solver", "physics_seconds", "analysis_seconds", "factorization_seconds", "solve_seconds",
+              "detection_seconds", "qp_seconds")
 # what a step records for the collision keys when the scene has collisions disabled
 _NO_COLLISIONS = {"impacts": 0, "zones": 0, "zone_iterations": 0, "qp_sizes": [], "rigid_zones": 0,
                   "proximity_pairs": 0, "detection_seconds": 0.0, "qp_seconds": 0.0}

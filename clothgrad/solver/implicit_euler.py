@@ -8,7 +8,7 @@ linear solve carry their own exact adjoints.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -22,7 +22,7 @@ from clothgrad.forces.stretching import stretching_forces
 from clothgrad.forces.wind import wind_forces
 from clothgrad.model import Model
 from clothgrad.solver.blocks import block_matvec
-from clothgrad.solver.linear import block_solve
+from clothgrad.solver.linear import LinearSolver, block_solve
 from clothgrad.state import Params
 
 
@@ -40,6 +40,8 @@ class StepInputs:
         obstacle_velocities: Obstacle vertex velocities during the step [m/s], [Vo, 3].
         contact_gradients: Differentiate repulsion and friction (``False``: their forces and
             blocks are constants of the backward pass, the original code's cut).
+        linear_solver: Factorizes the implicit matrix (keeps its symbolic analyses between
+            steps; its ``last_report`` describes the step's solve).
     """
 
     dt: float
@@ -50,6 +52,7 @@ class StepInputs:
     obstacle_positions: torch.Tensor | None = None
     obstacle_velocities: torch.Tensor | None = None
     contact_gradients: bool = True
+    linear_solver: LinearSolver = field(default_factory=LinearSolver)
 
 
 def implicit_euler_step(
@@ -103,7 +106,7 @@ def implicit_euler_step(
     if inputs.contacts is not None and inputs.contacts.count:
         force, jx_v, matrix, pattern = _add_contacts(model, x, v, mass, inputs, force, jx_v, matrix, h)
     rhs = h * (force + h * jx_v)
-    dv = block_solve(matrix, rhs, pattern)
+    dv = block_solve(matrix, rhs, pattern, inputs.linear_solver)
     v_next = v + dv
     return x + h * v_next, v_next
 

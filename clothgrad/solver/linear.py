@@ -1,10 +1,30 @@
 """Sparse direct solve of the implicit system and its adjoint (paper §3.2, DESIGN §2.2).
 
-The matrix is given by its 3 × 3 blocks on a fixed ``BlockPattern``; it is factorized once per
-step with SuperLU (reused for the adjoint solve).
+The matrix ``A = M − h ∂f/∂v − h² ∂f/∂x`` is given by its 3 × 3 blocks on a ``BlockPattern``. With
+the positive semidefinite element blocks it is symmetric positive definite, and it is factorized
+by CHOLMOD's supernodal Cholesky (SuiteSparse, through ``cvxopt.cholmod``); the same factor
+solves the adjoint system (``Aᵀ = A``). The symbolic analysis (fill-reducing ordering, supernodes)
+depends only on the pattern: it is done once per pattern and reused by every step, and a step
+with contacts, whose pattern grows by the blocks between the vertices of its cloth–cloth pairs,
+is factorized in the pattern of an earlier analysis when that pattern holds its blocks (the
+missing ones are zeros), so it is analysed again only when the contacts reach new blocks.
+A matrix that is not symmetric (to rounding) or not positive definite is factorized by SciPy's
+SuperLU instead, and the step's ``SolveReport`` says so and why.
+
+Measured on the project's 2-core EPYC machine (one thread; hanging 64 × 64 sheet, 12,675
+unknowns, 409k nonzeros): SuperLU factorization 127 ms + solve 2.7 ms; CHOLMOD supernodal
+numeric factorization 26–37 ms + solve 1.8 ms, symbolic analysis 8 ms (13 ms on a pyramid matrix
+with repulsion blocks); at 32 × 32 SuperLU 24.5 ms, CHOLMOD 4.3 ms. Simplicial CHOLMOD, cholespy
+and Jacobi- or AMG-preconditioned CG were slower than SuperLU. Two BLAS threads did not speed up
+the numeric factorization (25.6 vs 25.8 ms): the supernodes of a cloth mesh are small.
 """
 
 from __future__ import annotations
+
+import time
+import weakref
+from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import scipy.sparse as sp
@@ -13,37 +33,279 @@ import torch
 
 from clothgrad.model import BlockPattern
 
+SolveMethod = Literal["auto", "cholesky", "lu"]
+
+_SYMMETRY_TOLERANCE = 1e-12
+"""Largest ``|A_ij − A_ji|`` relative to ``max |A|`` for the Cholesky path (assembled matrices
+are symmetric to the last bit or to ~1e-25; a user's non-symmetric force model is not)."""
+
+_POOL_BYTES = 128 * 2**20
+"""Memory budget [bytes] of the idle numeric factors kept for reuse per analysis (see ``_Analysis``)."""
+
+_FILL_ESTIMATE = 8.0
+"""Assumed ratio of nonzeros in the Cholesky factor to nonzeros in the lower triangle of A (about
+8.4 on the 64 × 64 sheet, 3.6 on the wind mesh), for sizing the pool without reading a factor."""
+
+_GROWTH_LIMIT = 1.25
+"""An analysis pattern grown by contacts is kept while it has at most this many times the blocks
+of the step's pattern; beyond that the step's own pattern is analysed (fill-in stays bounded)."""
+
+
+@dataclass
+class SolveReport:
+    """How the last factorization was done (for ``Simulator.stats()``).
+
+    Attributes:
+        method: ``"cholesky"`` (CHOLMOD supernodal) or ``"lu"`` (SuperLU).
+        reason: Why SuperLU ran (``None`` for Cholesky): the matrix is not symmetric, not positive
+            definite, cvxopt is missing, or SuperLU was requested.
+        analysed: Whether a symbolic analysis ran for this factorization (a new pattern, or no
+            idle factor of the pattern to reuse).
+        analysis_seconds: Time of the pattern's analysis [s] (0 when reused).
+        factorization_seconds: Time of the numeric factorization [s] (SuperLU: all of it).
+        solve_seconds: Time of the forward solve [s].
+    """
+
+    method: str
+    reason: str | None = None
+    analysed: bool = False
+    analysis_seconds: float = 0.0
+    factorization_seconds: float = 0.0
+    solve_seconds: float = 0.0
+
 
 class Factorization:
-    """An LU factorization of a block-sparse matrix, for ``A z = b`` and ``Aᵀ d = g``."""
+    """A factorization of one block-sparse matrix, for ``A z = b`` and ``Aᵀ d = g``.
 
-    def __init__(self, pattern: BlockPattern, blocks: np.ndarray):
-        n = 3 * pattern.vertex_count
-        data = blocks.reshape(-1)[pattern.csc_order]
-        matrix = sp.csc_matrix((data, pattern.csc_indices, pattern.csc_indptr), shape=(n, n))
-        # The matrix is symmetric positive definite: a symmetric ordering of A + Aᵀ with
-        # diagonal pivots is both the fastest SuperLU setting and numerically safe here.
-        self._lu = spla.splu(
-            matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
-        )
+    Attributes:
+        pattern: The block pattern of the matrix.
+        report: How it was factorized.
+    """
+
+    def __init__(self, pattern: BlockPattern, report: SolveReport, solve, solve_transposed):
+        self.pattern = pattern
+        self.report = report
+        self._solve, self._solve_transposed = solve, solve_transposed
 
     def solve(self, rhs: np.ndarray, *, transpose: bool = False) -> np.ndarray:
         """Solve with a right-hand side of shape [V, 3]; returns [V, 3]."""
-        flat = self._lu.solve(np.ascontiguousarray(rhs.reshape(-1)), trans="T" if transpose else "N")
-        return flat.reshape(-1, 3)
+        flat = np.ascontiguousarray(rhs.reshape(-1), dtype=np.float64)
+        return (self._solve_transposed if transpose else self._solve)(flat).reshape(-1, 3)
+
+
+class LinearSolver:
+    """Factorizes the implicit matrices of one simulator, keeping the symbolic analyses.
+
+    Args:
+        method: ``"auto"`` (Cholesky, SuperLU where the matrix is not symmetric positive
+            definite), ``"cholesky"`` (the same; for symmetry with ``"lu"``) or ``"lu"`` (SuperLU
+            always, the reference).
+
+    Attributes:
+        last_report: The ``SolveReport`` of the latest factorization (``None`` before any).
+    """
+
+    def __init__(self, *, method: SolveMethod = "auto"):
+        if method not in ("auto", "cholesky", "lu"):
+            raise ValueError(f"method must be 'auto', 'cholesky' or 'lu', got {method!r}")
+        self.method = method
+        self._analysis: _Analysis | None = None
+        self.last_report: SolveReport | None = None
+
+    def factorize(self, pattern: BlockPattern, blocks: np.ndarray) -> Factorization:
+        """Factorize the matrix with ``blocks`` [B, 3, 3] (float64) on ``pattern``."""
+        if self.method == "lu":
+            factorization = _lu(pattern, blocks, "requested")
+        else:
+            factorization = self._cholesky_or_lu(pattern, blocks)
+        self.last_report = factorization.report
+        return factorization
+
+    def _cholesky_or_lu(self, pattern: BlockPattern, blocks: np.ndarray) -> Factorization:
+        try:
+            from cvxopt import cholmod
+        except ImportError:
+            return _lu(pattern, blocks, "cvxopt is not installed")
+        report = SolveReport(method="cholesky")
+        analysis, flat = self._analysis_for(pattern, blocks, report)
+        lower, upper = flat[analysis.lower_order], flat[analysis.upper_order]
+        scale = np.abs(flat).max(initial=0.0)
+        if np.abs(lower - upper).max(initial=0.0) > _SYMMETRY_TOLERANCE * scale:
+            return _lu(pattern, blocks, "not symmetric")
+        clock = time.perf_counter()
+        factor = analysis.lease(lower)
+        if factor is None:
+            factor = analysis.new_factor()
+            report.analysed = True
+            report.analysis_seconds += time.perf_counter() - clock
+        clock = time.perf_counter()
+        try:
+            cholmod.numeric(analysis.matrix, factor)
+        except ArithmeticError:
+            analysis.release(factor)
+            return _lu(pattern, blocks, "not positive definite")
+        report.factorization_seconds = time.perf_counter() - clock
+
+        def solve(rhs: np.ndarray) -> np.ndarray:
+            import cvxopt
+
+            solution = cvxopt.matrix(rhs)
+            cholmod.solve(factor, solution)
+            return np.array(solution, dtype=np.float64).reshape(-1)
+
+        factorization = Factorization(pattern, report, solve, solve)
+        weakref.finalize(factorization, analysis.release, factor)
+        return factorization
+
+    def _analysis_for(self, pattern: BlockPattern, blocks: np.ndarray, report: SolveReport) -> tuple["_Analysis", np.ndarray]:
+        """An analysis whose pattern holds ``pattern``'s blocks, and the blocks in its pattern
+        (flattened: 9 entries per block)."""
+        analysis = self._analysis
+        if analysis is not None and analysis.pattern is pattern:
+            return analysis, blocks.reshape(-1)
+        keys = _block_keys(pattern)
+        if analysis is not None and analysis.vertex_count == pattern.vertex_count:
+            position = analysis.positions(keys)
+            if position is not None:
+                return analysis, analysis.spread(blocks, position)
+            union = np.union1d(analysis.keys, keys)
+            if union.size <= _GROWTH_LIMIT * keys.size:
+                keys = union
+        clock = time.perf_counter()
+        analysis = _Analysis(keys, pattern)
+        self._analysis = analysis
+        report.analysed = True
+        report.analysis_seconds = time.perf_counter() - clock
+        if analysis.pattern is pattern:
+            return analysis, blocks.reshape(-1)
+        return analysis, analysis.spread(blocks, analysis.positions(_block_keys(pattern)))
+
+
+class _Analysis:
+    """The symbolic analysis of one pattern and a pool of numeric factors for it.
+
+    CHOLMOD factorizes numerically into the object of the symbolic analysis, so every
+    factorization that must live on (for its adjoint solve in backward) needs its own copy; the
+    copies of finished factorizations return to a pool (up to ``_POOL_BYTES``), so a rollout
+    recorded for backward analyses once per pattern too, and a rollout without gradients keeps
+    reusing one factor.
+
+    Args:
+        keys: Sorted block keys ``row · V + col`` of the analysed pattern.
+        pattern: A pattern with exactly these blocks, when the caller has one (else ``None``).
+    """
+
+    def __init__(self, keys: np.ndarray, pattern: BlockPattern | None):
+        import cvxopt
+
+        vertex_count = pattern.vertex_count
+        self.vertex_count = vertex_count
+        self.keys = keys
+        self.pattern = pattern if pattern is not None and keys.size == pattern.block_count else None
+        rows, cols = keys // vertex_count, keys % vertex_count
+        # scalar entries (3 r + i, 3 c + j) of the lower triangle: all of a block below the
+        # diagonal, i >= j of a diagonal block
+        i, j = np.divmod(np.arange(9), 3)
+        block = np.repeat(np.arange(keys.size), 9)
+        i, j = np.tile(i, keys.size), np.tile(j, keys.size)
+        scalar_row, scalar_col = 3 * rows[block] + i, 3 * cols[block] + j
+        lower = scalar_row >= scalar_col
+        # position of each lower entry in the flattened blocks, and of its mirror (c, r)ᵀ
+        flat_position = 9 * block[lower] + 3 * i[lower] + j[lower]
+        mirror_key = cols[block[lower]] * vertex_count + rows[block[lower]]
+        mirror_block = np.minimum(np.searchsorted(keys, mirror_key), keys.size - 1)
+        if np.any(keys[mirror_block] != mirror_key):
+            raise ValueError("the block pattern is not structurally symmetric")
+        mirror_position = 9 * mirror_block + 3 * j[lower] + i[lower]
+        size = 3 * vertex_count
+        # cvxopt stores the entries in its own (column-major) order: read it back from values
+        # that are the entries' positions (flat_position is increasing, so searchsorted finds them)
+        matrix = cvxopt.spmatrix(
+            cvxopt.matrix(flat_position.astype(np.float64)),
+            cvxopt.matrix(scalar_row[lower].astype(np.int64)),
+            cvxopt.matrix(scalar_col[lower].astype(np.int64)),
+            (size, size),
+        )
+        order = np.array(matrix.V, dtype=np.float64).reshape(-1).astype(np.int64)
+        self.lower_order = order
+        self.upper_order = mirror_position[np.searchsorted(flat_position, order)]
+        self.matrix = matrix
+        self._free: list = []
+        self._pool_limit = max(1, int(_POOL_BYTES // (8.0 * _FILL_ESTIMATE * order.size)))
+        self._block_count = keys.size
+
+    def positions(self, keys: np.ndarray) -> np.ndarray | None:
+        """Index of each block key in the analysed pattern, or ``None`` if one is missing."""
+        position = np.searchsorted(self.keys, keys)
+        if np.any(position >= self.keys.size):
+            return None
+        if np.any(self.keys[position] != keys):
+            return None
+        return position
+
+    def spread(self, blocks: np.ndarray, position: np.ndarray) -> np.ndarray:
+        """``blocks`` [B, 3, 3] placed at ``position`` in the analysed pattern (zeros elsewhere),
+        flattened."""
+        spread = np.zeros((self._block_count, 3, 3))
+        spread[position] = blocks
+        return spread.reshape(-1)
+
+    def lease(self, lower_values: np.ndarray):
+        """Load the values of the lower triangle (in ``lower_order``) into the matrix and hand
+        out an idle factor object for ``cholmod.numeric`` (``None``: none is idle, see
+        ``new_factor``)."""
+        import cvxopt
+
+        self.matrix.V = cvxopt.matrix(lower_values)
+        return self._free.pop() if self._free else None
+
+    def new_factor(self):
+        """A new factor object: the symbolic analysis of the pattern."""
+        from cvxopt import cholmod
+
+        return cholmod.symbolic(self.matrix, uplo="L")
+
+    def release(self, factor) -> None:
+        """Return a factor object that no factorization uses any more."""
+        if len(self._free) < self._pool_limit:
+            self._free.append(factor)
+
+
+def _block_keys(pattern: BlockPattern) -> np.ndarray:
+    """Sorted block keys ``row · V + col`` of a pattern, int64 [B]."""
+    return pattern.rows.numpy() * pattern.vertex_count + pattern.cols.numpy()
+
+
+def _lu(pattern: BlockPattern, blocks: np.ndarray, reason: str) -> Factorization:
+    """SuperLU factorization of the matrix (the fallback, and the reference)."""
+    clock = time.perf_counter()
+    n = 3 * pattern.vertex_count
+    data = blocks.reshape(-1)[pattern.csc_order]
+    matrix = sp.csc_matrix((data, pattern.csc_indices, pattern.csc_indptr), shape=(n, n))
+    # for the (nearly always) symmetric matrices a symmetric ordering of A + Aᵀ with diagonal
+    # pivots is the fastest SuperLU setting; threshold pivoting keeps it safe for the others
+    lu = spla.splu(matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.1, options={"SymmetricMode": True})
+    report = SolveReport(method="lu", reason=reason, factorization_seconds=time.perf_counter() - clock)
+    return Factorization(pattern, report, lambda rhs: lu.solve(rhs), lambda rhs: lu.solve(rhs, trans="T"))
 
 
 class _BlockSolve(torch.autograd.Function):
+    # The factorization (a non-tensor) rides on a saved empty tensor rather than on ctx: under
+    # torch.utils.checkpoint the saved tensors of a segment are dropped after its forward and
+    # recomputed in backward, which frees the factorizations with them and gives the
+    # recomputed ones to backward; anything kept on ctx would stay alive for the whole rollout.
     @staticmethod
-    def forward(ctx, blocks, rhs, pattern):  # type: ignore[override]
-        factor = Factorization(pattern, blocks.detach().cpu().numpy())
-        z = factor.solve(rhs.detach().cpu().numpy())
+    def forward(ctx, blocks, rhs, pattern, solver):  # type: ignore[override]
+        factorization = solver.factorize(pattern, blocks.detach().cpu().numpy().astype(np.float64, copy=False))
+        clock = time.perf_counter()
+        z = factorization.solve(rhs.detach().cpu().numpy())
+        factorization.report.solve_seconds = time.perf_counter() - clock
         if not np.all(np.isfinite(z)):
             raise FloatingPointError("implicit solve produced non-finite values (singular or indefinite matrix)")
         solution = torch.as_tensor(z, dtype=rhs.dtype, device=rhs.device)
-        ctx.factor = factor
-        ctx.pattern = pattern
-        ctx.save_for_backward(solution)
+        carrier = torch.empty(0)
+        carrier.factorization = factorization
+        ctx.save_for_backward(solution, carrier)
         return solution
 
     # z = A⁻¹ b. For incoming ḡ = ∂L/∂z, solve Aᵀ d = ḡ (same factorization); then
@@ -51,25 +313,28 @@ class _BlockSolve(torch.autograd.Function):
     # ∂L/∂A_(i,j) = −d_i z_jᵀ (paper eq. 4–5).
     @staticmethod
     def backward(ctx, grad_solution):  # type: ignore[override]
-        (solution,) = ctx.saved_tensors
-        d = ctx.factor.solve(grad_solution.detach().cpu().numpy(), transpose=True)
+        solution, carrier = ctx.saved_tensors
+        factorization = carrier.factorization
+        d = factorization.solve(grad_solution.detach().cpu().numpy(), transpose=True)
         d = torch.as_tensor(d, dtype=solution.dtype, device=solution.device)
-        pattern = ctx.pattern
+        pattern = factorization.pattern
         rows = pattern.rows.to(solution.device)
         cols = pattern.cols.to(solution.device)
         grad_blocks = -d[rows][:, :, None] * solution[cols][:, None, :]
-        return grad_blocks, d, None
+        return grad_blocks, d, None, None
 
 
-def block_solve(blocks: torch.Tensor, rhs: torch.Tensor, pattern: BlockPattern) -> torch.Tensor:
+def block_solve(blocks: torch.Tensor, rhs: torch.Tensor, pattern: BlockPattern, solver: LinearSolver) -> torch.Tensor:
     """Solve ``A z = b`` for block-sparse ``A``, differentiably in both.
 
     Args:
         blocks: Matrix blocks [B, 3, 3] on ``pattern``.
         rhs: Right-hand side [V, 3].
         pattern: The block pattern.
+        solver: The factorizing solver (keeps symbolic analyses between calls; its
+            ``last_report`` describes this solve).
 
     Returns:
         The solution [V, 3].
     """
-    return _BlockSolve.apply(blocks, rhs, pattern)
+    return _BlockSolve.apply(blocks, rhs, pattern, solver)

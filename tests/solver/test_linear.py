@@ -1,35 +1,48 @@
-"""The sparse solve and its adjoint; the scatter-sum used for assembly."""
+"""The sparse solve and its adjoint (Cholesky and SuperLU paths); the scatter-sum used for assembly."""
 
 from __future__ import annotations
 
+import gc
+
 import numpy as np
+import pytest
 import torch
 
 from clothgrad.model import BlockPattern
 from clothgrad.solver.blocks import Scatter, block_matvec
-from clothgrad.solver.linear import block_solve
+from clothgrad.solver.linear import LinearSolver, block_solve
 
 F64 = torch.float64
 
 
-def random_spd_blocks(pattern: BlockPattern, seed: int = 0) -> torch.Tensor:
-    """Symmetric, diagonally dominant blocks on ``pattern``."""
+def mirror_index(pattern: BlockPattern) -> torch.Tensor:
+    """Index of the block (c, r) for each block (r, c) of a structurally symmetric pattern."""
+    keys = pattern.rows * pattern.vertex_count + pattern.cols
+    return torch.searchsorted(keys, pattern.cols * pattern.vertex_count + pattern.rows)
+
+
+def symmetric(blocks: torch.Tensor, pattern: BlockPattern) -> torch.Tensor:
+    """``(A + Aᵀ) / 2`` on the pattern (differentiable)."""
+    return 0.5 * (blocks + blocks[mirror_index(pattern)].transpose(1, 2))
+
+
+def random_spd_blocks(pattern: BlockPattern, seed: int = 0, *, shift: float = 20.0) -> torch.Tensor:
+    """Symmetric blocks on ``pattern``, diagonally dominant (positive definite) for a large ``shift``."""
     g = torch.Generator().manual_seed(seed)
-    blocks = torch.randn(pattern.block_count, 3, 3, generator=g, dtype=F64)
-    # symmetrize: the block (i, j) must be the transpose of (j, i)
-    key = {(int(r), int(c)): k for k, (r, c) in enumerate(zip(pattern.rows, pattern.cols))}
-    for (r, c), k in key.items():
-        if r > c:
-            blocks[k] = blocks[key[(c, r)]].T
-        elif r == c:
-            blocks[k] = blocks[k] + blocks[k].T + 20 * torch.eye(3, dtype=F64)
+    blocks = symmetric(torch.randn(pattern.block_count, 3, 3, generator=g, dtype=F64), pattern)
+    diagonal = pattern.rows == pattern.cols
+    blocks[diagonal] += shift * torch.eye(3, dtype=F64)
     return blocks
 
 
-def chain_pattern(vertex_count: int) -> BlockPattern:
-    rows = np.concatenate([np.arange(vertex_count), np.arange(vertex_count - 1), np.arange(1, vertex_count)])
-    cols = np.concatenate([np.arange(vertex_count), np.arange(1, vertex_count), np.arange(vertex_count - 1)])
-    return BlockPattern.from_pairs(rows, cols, vertex_count)[0]
+def chain_pattern(vertex_count: int, *, extra: list[tuple[int, int]] = ()) -> BlockPattern:
+    """Blocks (i, i), (i, i ± 1), and each ``extra`` pair in both orders."""
+    rows = [np.arange(vertex_count), np.arange(vertex_count - 1), np.arange(1, vertex_count)]
+    cols = [np.arange(vertex_count), np.arange(1, vertex_count), np.arange(vertex_count - 1)]
+    for a, b in extra:
+        rows.append(np.array([a, b]))
+        cols.append(np.array([b, a]))
+    return BlockPattern.from_pairs(np.concatenate(rows), np.concatenate(cols), vertex_count)[0]
 
 
 def dense(blocks: torch.Tensor, pattern: BlockPattern) -> torch.Tensor:
@@ -39,22 +52,120 @@ def dense(blocks: torch.Tensor, pattern: BlockPattern) -> torch.Tensor:
     return out.reshape(3 * n, 3 * n)
 
 
-def test_block_solve_matches_a_dense_solve():
-    """The SuperLU solve on the block pattern equals a dense solve of the same matrix."""
+@pytest.mark.parametrize("method", ["auto", "lu"])
+def test_block_solve_matches_a_dense_solve(method):
+    """The Cholesky (auto) and SuperLU solves on the block pattern equal a dense solve."""
     pattern = chain_pattern(6)
     blocks = random_spd_blocks(pattern)
     rhs = torch.randn(6, 3, generator=torch.Generator().manual_seed(1), dtype=F64)
-    z = block_solve(blocks, rhs, pattern)
+    solver = LinearSolver(method=method)
+    z = block_solve(blocks, rhs, pattern, solver)
+    assert solver.last_report.method == ("cholesky" if method == "auto" else "lu")
     expected = torch.linalg.solve(dense(blocks, pattern), rhs.reshape(-1)).reshape(6, 3)
     torch.testing.assert_close(z, expected, rtol=1e-12, atol=1e-14)
 
 
-def test_block_solve_adjoint_gradcheck():
-    """The adjoint solve (∂L/∂b = A⁻ᵀ ḡ, ∂L/∂A_ij = −d_i z_jᵀ) matches finite differences."""
+def test_cholesky_solve_and_adjoint_gradcheck():
+    """The Cholesky path's solution and adjoint (∂L/∂b = A⁻ᵀ ḡ, ∂L/∂A_ij = −d_i z_jᵀ) match finite
+    differences along symmetric perturbations (every evaluation stays on the Cholesky path)."""
+    pattern = chain_pattern(4, extra=[(0, 3)])
+    solver = LinearSolver()
+    blocks = random_spd_blocks(pattern).requires_grad_(True)
+    rhs = torch.randn(4, 3, generator=torch.Generator().manual_seed(2), dtype=F64).requires_grad_(True)
+    methods = set()
+
+    def solve(a, b):
+        z = block_solve(symmetric(a, pattern), b, pattern, solver)
+        methods.add(solver.last_report.method)
+        return z
+
+    assert torch.autograd.gradcheck(solve, (blocks, rhs), eps=1e-6, atol=1e-8)
+    assert methods == {"cholesky"}
+
+
+def test_lu_adjoint_gradcheck():
+    """The SuperLU path's adjoint matches finite differences in every (also non-symmetric) block entry."""
     pattern = chain_pattern(4)
     blocks = random_spd_blocks(pattern).requires_grad_(True)
     rhs = torch.randn(4, 3, generator=torch.Generator().manual_seed(2), dtype=F64).requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda a, b: block_solve(a, b, pattern), (blocks, rhs), eps=1e-6, atol=1e-8)
+    solver = LinearSolver(method="lu")
+    assert torch.autograd.gradcheck(lambda a, b: block_solve(a, b, pattern, solver), (blocks, rhs), eps=1e-6, atol=1e-8)
+
+
+def test_cholesky_and_lu_give_the_same_solution_and_gradient():
+    """On a symmetric positive definite matrix the Cholesky path and SuperLU agree in value and gradient."""
+    pattern = chain_pattern(7, extra=[(1, 5), (2, 6)])
+    rhs = torch.randn(7, 3, generator=torch.Generator().manual_seed(3), dtype=F64)
+    results = {}
+    for method in ("auto", "lu"):
+        blocks = random_spd_blocks(pattern, shift=8.0).requires_grad_(True)
+        b = rhs.clone().requires_grad_(True)
+        solver = LinearSolver(method=method)
+        z = block_solve(blocks, b, pattern, solver)
+        (z * torch.linspace(-1, 1, 21, dtype=F64).reshape(7, 3)).sum().backward()
+        results[solver.last_report.method] = (z.detach(), blocks.grad, b.grad)
+    for cholesky, lu in zip(results["cholesky"], results["lu"]):
+        torch.testing.assert_close(cholesky, lu, rtol=1e-11, atol=1e-13)
+
+
+@pytest.mark.parametrize("case", ["indefinite", "non-symmetric"])
+def test_fallback_to_lu_is_reported_and_exact(case):
+    """A matrix that is not symmetric positive definite goes to SuperLU, the report says why, and
+    the solution and its gradient are exact (dense solve, finite differences)."""
+    pattern = chain_pattern(5)
+    blocks = random_spd_blocks(pattern, shift=0.5 if case == "indefinite" else 20.0)
+    if case == "non-symmetric":
+        blocks[1, 0, 2] += 0.3
+    rhs = torch.randn(5, 3, generator=torch.Generator().manual_seed(4), dtype=F64)
+    if case == "indefinite":
+        assert torch.linalg.eigvalsh(dense(blocks, pattern)).min() < 0
+    solver = LinearSolver()
+    z = block_solve(blocks, rhs, pattern, solver)
+    report = solver.last_report
+    assert report.method == "lu"
+    assert report.reason == ("not positive definite" if case == "indefinite" else "not symmetric")
+    expected = torch.linalg.solve(dense(blocks, pattern), rhs.reshape(-1)).reshape(5, 3)
+    torch.testing.assert_close(z, expected, rtol=1e-10, atol=1e-12)
+    a, b = blocks.clone().requires_grad_(True), rhs.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda a, b: block_solve(a, b, pattern, solver), (a, b), eps=1e-6, atol=1e-8)
+
+
+def test_symbolic_analysis_is_reused_until_the_pattern_grows():
+    """One analysis per pattern: the same pattern, and a pattern inside the analysed one (a step
+    with fewer contact blocks), reuse it; a pattern with new blocks is analysed again."""
+    solver = LinearSolver()
+    rhs = torch.ones(8, 3, dtype=F64)
+    analysed = []
+    for pattern in (
+        chain_pattern(8, extra=[(0, 4), (2, 7)]),
+        chain_pattern(8, extra=[(0, 4), (2, 7)]),
+        chain_pattern(8, extra=[(2, 7)]),
+        chain_pattern(8, extra=[(1, 6)]),
+    ):
+        blocks = random_spd_blocks(pattern)
+        z = block_solve(blocks, rhs, pattern, solver)
+        expected = torch.linalg.solve(dense(blocks, pattern), rhs.reshape(-1)).reshape(8, 3)
+        torch.testing.assert_close(z, expected, rtol=1e-12, atol=1e-14)
+        assert solver.last_report.method == "cholesky"
+        analysed.append(solver.last_report.analysed)
+    assert analysed == [True, False, False, True]
+
+
+def test_factorizations_are_released_after_backward():
+    """A factorization lives exactly as long as the graph that needs it for the adjoint solve:
+    its CHOLMOD factor returns to the pool, and further solves need no new analysis."""
+    pattern = chain_pattern(6)
+    solver = LinearSolver()
+    blocks = random_spd_blocks(pattern).requires_grad_(True)
+    rhs = torch.ones(6, 3, dtype=F64)
+    zs = [block_solve(blocks * (1 + 0.1 * k), rhs, pattern, solver) for k in range(3)]
+    torch.stack(zs).sum().backward()
+    del zs
+    gc.collect()
+    for _ in range(3):
+        with torch.no_grad():
+            block_solve(blocks, rhs, pattern, solver)
+        assert not solver.last_report.analysed
 
 
 def test_scatter_sums_rows_and_its_adjoint_gathers():
