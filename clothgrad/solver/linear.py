@@ -32,6 +32,7 @@ import scipy.sparse.linalg as spla
 import torch
 
 from clothgrad.model import BlockPattern
+from clothgrad.solver.cholesky import CholeskyPattern, cholesky_solve
 
 SolveMethod = Literal["auto", "cholesky", "lu"]
 
@@ -123,7 +124,7 @@ class LinearSolver:
 
     def _cholesky_or_lu(self, pattern: BlockPattern, blocks: np.ndarray) -> Factorization:
         try:
-            from cvxopt import cholmod
+            import cvxopt  # noqa: F401
         except ImportError:
             return _lu(pattern, blocks, "cvxopt is not installed")
         report = SolveReport(method="cholesky")
@@ -135,23 +136,19 @@ class LinearSolver:
         clock = time.perf_counter()
         factor = analysis.lease(lower)
         if factor is None:
-            factor = analysis.new_factor()
+            factor = analysis.cholesky.analyse()
             report.analysed = True
             report.analysis_seconds += time.perf_counter() - clock
         clock = time.perf_counter()
         try:
-            cholmod.numeric(analysis.matrix, factor)
+            analysis.cholesky.factorize(factor)
         except ArithmeticError:
             analysis.release(factor)
             return _lu(pattern, blocks, "not positive definite")
         report.factorization_seconds = time.perf_counter() - clock
 
         def solve(rhs: np.ndarray) -> np.ndarray:
-            import cvxopt
-
-            solution = cvxopt.matrix(rhs)
-            cholmod.solve(factor, solution)
-            return np.array(solution, dtype=np.float64).reshape(-1)
+            return cholesky_solve(factor, rhs)
 
         factorization = Factorization(pattern, report, solve, solve)
         weakref.finalize(factorization, analysis.release, factor)
@@ -195,13 +192,11 @@ class _Analysis:
         pattern: A pattern with exactly these blocks, when the caller has one (else ``None``).
     """
 
-    def __init__(self, keys: np.ndarray, pattern: BlockPattern | None):
-        import cvxopt
-
+    def __init__(self, keys: np.ndarray, pattern: BlockPattern):
         vertex_count = pattern.vertex_count
         self.vertex_count = vertex_count
         self.keys = keys
-        self.pattern = pattern if pattern is not None and keys.size == pattern.block_count else None
+        self.pattern = pattern if keys.size == pattern.block_count else None
         rows, cols = keys // vertex_count, keys % vertex_count
         # scalar entries (3 r + i, 3 c + j) of the lower triangle: all of a block below the
         # diagonal, i >= j of a diagonal block
@@ -210,26 +205,16 @@ class _Analysis:
         i, j = np.tile(i, keys.size), np.tile(j, keys.size)
         scalar_row, scalar_col = 3 * rows[block] + i, 3 * cols[block] + j
         lower = scalar_row >= scalar_col
+        block, i, j = block[lower], i[lower], j[lower]
         # position of each lower entry in the flattened blocks, and of its mirror (c, r)ᵀ
-        flat_position = 9 * block[lower] + 3 * i[lower] + j[lower]
-        mirror_key = cols[block[lower]] * vertex_count + rows[block[lower]]
+        mirror_key = cols[block] * vertex_count + rows[block]
         mirror_block = np.minimum(np.searchsorted(keys, mirror_key), keys.size - 1)
         if np.any(keys[mirror_block] != mirror_key):
             raise ValueError("the block pattern is not structurally symmetric")
-        mirror_position = 9 * mirror_block + 3 * j[lower] + i[lower]
-        size = 3 * vertex_count
-        # cvxopt stores the entries in its own (column-major) order: read it back from values
-        # that are the entries' positions (flat_position is increasing, so searchsorted finds them)
-        matrix = cvxopt.spmatrix(
-            cvxopt.matrix(flat_position.astype(np.float64)),
-            cvxopt.matrix(scalar_row[lower].astype(np.int64)),
-            cvxopt.matrix(scalar_col[lower].astype(np.int64)),
-            (size, size),
-        )
-        order = np.array(matrix.V, dtype=np.float64).reshape(-1).astype(np.int64)
-        self.lower_order = order
-        self.upper_order = mirror_position[np.searchsorted(flat_position, order)]
-        self.matrix = matrix
+        self.cholesky = CholeskyPattern(scalar_row[lower], scalar_col[lower], 3 * vertex_count)
+        order = self.cholesky.order
+        self.lower_order = (9 * block + 3 * i + j)[order]
+        self.upper_order = (9 * mirror_block + 3 * j + i)[order]
         self._free: list = []
         self._pool_limit = max(1, int(_POOL_BYTES // (8.0 * _FILL_ESTIMATE * order.size)))
         self._block_count = keys.size
@@ -252,18 +237,9 @@ class _Analysis:
 
     def lease(self, lower_values: np.ndarray):
         """Load the values of the lower triangle (in ``lower_order``) into the matrix and hand
-        out an idle factor object for ``cholmod.numeric`` (``None``: none is idle, see
-        ``new_factor``)."""
-        import cvxopt
-
-        self.matrix.V = cvxopt.matrix(lower_values)
+        out an idle factor object for it (``None``: none is idle, ``cholesky.analyse`` makes one)."""
+        self.cholesky.load(lower_values)
         return self._free.pop() if self._free else None
-
-    def new_factor(self):
-        """A new factor object: the symbolic analysis of the pattern."""
-        from cvxopt import cholmod
-
-        return cholmod.symbolic(self.matrix, uplo="L")
 
     def release(self, factor) -> None:
         """Return a factor object that no factorization uses any more."""
