@@ -7,12 +7,13 @@ impact-zone QPs with their contact geometry).
 
 from clothgrad.errors import SimulationError
 from clothgrad.gradients import GradientReport, gradcheck
-from clothgrad.response.impact_zones import CollisionResolutionError
+from clothgrad.response.impact_zones import CollisionFallbackWarning, CollisionResolutionError
 from clothgrad.scene import Scene, load_scene, scene_names
 from clothgrad.simulator import Simulator
 from clothgrad.state import Params, State
 
 __all__ = [
+    "CollisionFallbackWarning",
     "CollisionResolutionError",
     "GradientReport",
     "Params",

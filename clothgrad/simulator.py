@@ -15,7 +15,7 @@ from clothgrad.collision.detect import ImpactDetector
 from clothgrad.collision.intersection import edge_face_crossings
 from clothgrad.errors import SimulationError
 from clothgrad.forces.repulsion import ContactPairs
-from clothgrad.response.impact_zones import ResponseSettings, resolve_impacts
+from clothgrad.response.impact_zones import CollisionFallbackWarning, ResponseSettings, resolve_impacts
 from clothgrad.model import Model
 from clothgrad.scene.spec import Scene
 from clothgrad.solver.implicit_euler import StepInputs, implicit_euler_step
@@ -93,6 +93,7 @@ class Simulator:
             time_gradient=contact_gradients == "full",
         )
         self._stats: dict[int, dict] = {}
+        self._fallback_warned = False
         self._last_close_pairs = 0
         if self._detector is not None:
             self._check_start_is_intersection_free(initial_intersections)
@@ -253,6 +254,7 @@ class Simulator:
             )
 
         self._stats = {}
+        self._fallback_warned = False
         positions = [state.x]
         segment = checkpoint_every or num_steps
         done = 0
@@ -359,9 +361,19 @@ class Simulator:
         )
         record.update(
             impacts=stats.impacts, zones=stats.zones, zone_iterations=stats.zone_iterations,
-            qp_sizes=stats.qp_sizes, rigid_zones=stats.rigid_zones, proximity_pairs=self._last_close_pairs,
+            qp_sizes=stats.qp_sizes, qp_solvers=stats.qp_solvers, rigid_zones=stats.rigid_zones,
+            fallbacks=stats.fallbacks, proximity_pairs=self._last_close_pairs,
             detection_seconds=stats.detection_seconds, qp_seconds=stats.qp_seconds,
         )
+        if stats.fallbacks and not self._fallback_warned:
+            self._fallback_warned = True
+            warnings.warn(
+                f"step {state.step}: the collision response used a fallback ({'; '.join(stats.fallbacks)}); "
+                "such zones do not move as the QP would move them (sim.stats()['fallbacks'] lists every use; "
+                "this warning is given once per rollout)",
+                CollisionFallbackWarning,
+                stacklevel=4,
+            )
         if stats.impacts == 0:
             return x_tilde, v
         return x, (x - state.x) / self.dt
@@ -374,10 +386,14 @@ class Simulator:
         Returns:
             Lists with one entry per step: ``impacts`` (impacts resolved), ``zones``,
             ``zone_iterations``, ``qp_sizes`` ((n, m) of each zone QP solved; a zone whose impacts
-            did not change since the previous pass keeps its solution), ``rigid_zones``
-            (distinct cloth vertices moved rigidly, for zones whose QP is too large or infeasible,
-            or frozen at their start positions, for zones that did not settle), ``proximity_pairs`` (pairs within the repulsion
-            thickness at the start of the step), ``linear_solver`` (how the implicit matrix was
+            did not change since the previous pass keeps its solution), ``qp_solvers`` (``"dense"``
+            or ``"sparse"`` for each of them: zones with more than ``DENSE_QP_ENTRIES`` entries in
+            ``G`` are solved by the sparse interior-point method), ``rigid_zones`` (distinct cloth
+            vertices moved rigidly, for zones whose constraints are infeasible, or frozen at their
+            start positions, for zones that did not settle), ``fallbacks`` (each use of those
+            fallbacks in words; a ``CollisionFallbackWarning`` is given at the first use in a
+            rollout), ``proximity_pairs`` (pairs within the repulsion thickness at the start of
+            the step), ``linear_solver`` (how the implicit matrix was
             factorized: ``"cholesky"``, CHOLMOD's supernodal Cholesky, or ``"lu (<reason>)"``,
             SuperLU where the matrix is not symmetric positive definite), and wall times [s]:
             ``physics_seconds`` (implicit step: assembly, factorization and solve),
@@ -426,12 +442,12 @@ class Simulator:
         return params
 
 
-_STAT_KEYS = ("impacts", "zones", "zone_iterations", "qp_sizes", "rigid_zones", "proximity_pairs",
+_STAT_KEYS = ("impacts", "zones", "zone_iterations", "qp_sizes", "qp_solvers", "rigid_zones", "fallbacks", "proximity_pairs",
               "linear_solver", "physics_seconds", "analysis_seconds", "factorization_seconds", "solve_seconds",
               "detection_seconds", "qp_seconds")
 # what a step records for the collision keys when the scene has collisions disabled
-_NO_COLLISIONS = {"impacts": 0, "zones": 0, "zone_iterations": 0, "qp_sizes": [], "rigid_zones": 0,
-                  "proximity_pairs": 0, "detection_seconds": 0.0, "qp_seconds": 0.0}
+_NO_COLLISIONS = {"impacts": 0, "zones": 0, "zone_iterations": 0, "qp_sizes": [], "qp_solvers": [], "rigid_zones": 0,
+                  "fallbacks": [], "proximity_pairs": 0, "detection_seconds": 0.0, "qp_seconds": 0.0}
 
 
 class _Segment:

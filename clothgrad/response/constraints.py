@@ -120,6 +120,30 @@ def _time_variation(impacts: Impacts, s: torch.Tensor, e: torch.Tensor, thicknes
     return variation
 
 
+@dataclass
+class ZoneConstraints:
+    """``G z + h <= 0`` of one zone by its nonzeros: row j of ``G`` [m, 3 n] has ``values[j, k, :]``
+    in the columns ``3 · local[verts[j, k]] + (0, 1, 2)`` of its cloth vertices k.
+
+    Attributes:
+        rows, columns: Row and column of each nonzero of ``G``, int64 [N] (sorted by row, then
+            column: CSR order; no duplicates, the four vertices of an impact being distinct).
+        values: The nonzeros [N] (differentiable).
+        h: Offsets [m] (differentiable).
+        shape: ``(m, 3 n)``.
+    """
+
+    rows: torch.Tensor
+    columns: torch.Tensor
+    values: torch.Tensor
+    h: torch.Tensor
+    shape: tuple[int, int]
+
+    def dense(self) -> torch.Tensor:
+        """``G`` as a dense [m, 3 n] tensor (differentiable)."""
+        return self.values.new_zeros(self.shape).index_put((self.rows, self.columns), self.values)
+
+
 def zone_constraints(
     impacts: Impacts,
     geometry: ImpactGeometry,
@@ -127,7 +151,7 @@ def zone_constraints(
     obstacle_end: torch.Tensor,
     thickness: float,
     zone_size: int,
-) -> tuple[torch.Tensor, torch.Tensor]:
+) -> ZoneConstraints:
     """``G`` [m, 3 n] and ``h`` [m] of one zone: ``G z + h <= 0`` ⇔ ``n · Σ_k w_k z_k >= δ``.
 
     Args:
@@ -143,10 +167,15 @@ def zone_constraints(
     weights, normal = geometry.weights, geometry.normal
     m = verts.shape[0]
     free = verts < vertex_count
-    rows = torch.arange(m, device=verts.device)[:, None].expand(-1, 4)
-    cols = local[verts.clamp(max=vertex_count - 1)]
     contribution = -(weights[:, :, None] * normal[:, None, :])  # [m, 4, 3]
-    g = normal.new_zeros(m, zone_size, 3).index_put((rows[free], cols[free]), contribution[free], accumulate=True)
+    row = torch.arange(m, device=verts.device)[:, None, None].expand(-1, 4, 3)
+    column = 3 * local[verts.clamp(max=vertex_count - 1)][:, :, None] + torch.arange(3, device=verts.device)
+    keep = free[:, :, None].expand(-1, 4, 3)
+    rows, columns, values = row[keep], column[keep], contribution[keep]
+    order = torch.argsort(rows * (3 * zone_size) + columns)
     padded = torch.cat([obstacle_end.new_zeros(vertex_count, 3), obstacle_end])
     fixed_term = (weights * (normal[:, None, :] * padded[verts]).sum(-1) * (~free)).sum(1)
-    return g.reshape(m, 3 * zone_size), thickness - fixed_term
+    return ZoneConstraints(
+        rows=rows[order], columns=columns[order], values=values[order], h=thickness - fixed_term,
+        shape=(m, 3 * zone_size),
+    )

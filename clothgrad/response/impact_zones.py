@@ -4,17 +4,22 @@ Loop: detect impacts between the start positions and the current end positions �
 impacts found so far into zones of cloth vertices that touch → for each zone solve
 ``min ½ (z − x̃)ᵀ W (z − x̃)  s.t.  G z + h <= 0`` (one row per impact:
 ``Σ_k w_k n·z_k >= δ``, obstacle vertices folded into ``h``) → detect again, until no new impact.
-A zone whose QP cannot be solved (too large for the dense solvers, or infeasible) moves rigidly
-(Bridson et al. 2002's rigid impact zones: the start positions translated and turned so that the
-zone's linear and angular momentum are those of the candidate motion); a zone that needs this
-again on a later pass, and zones that do not settle within the iteration budget, are frozen (they
-keep their start-of-step positions, which were collision-free); if impacts remain
-after that, ``CollisionResolutionError`` is raised with a dump of the state. Never a silently
-penetrating state.
+Small zones' QPs are solved by the dense exact methods (``response.qp``), large ones (over
+``DENSE_QP_ENTRIES`` entries of ``G``) by the sparse interior-point method (``response.sparse_qp``),
+both to a relative KKT residual of 1e-10 or better; every solver loop is capped, and a QP that
+fails for any other reason than infeasibility raises ``CollisionResolutionError`` naming the step
+and the zone. Fallbacks, the last resorts, each recorded in the statistics (``fallbacks``): a zone
+whose constraints are infeasible moves rigidly (Bridson et al. 2002's rigid impact zones: the
+start positions translated and turned so that the zone's linear and angular momentum are those of
+the candidate motion); a zone that needs this again on a later pass, and zones that do not settle
+within the iteration budget, are frozen (they keep their start-of-step positions, which were
+collision-free); if impacts remain after that, ``CollisionResolutionError`` is raised with a dump
+of the state. Never a silently penetrating state.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -30,6 +35,11 @@ from clothgrad.collision.proximity import closest_points
 from clothgrad.errors import SimulationError
 from clothgrad.response.constraints import ImpactGeometry, impact_geometry, zone_constraints
 from clothgrad.response.qp import DENSE_ENTRY_LIMIT, QPError, zone_qp
+from clothgrad.response.sparse_qp import SPARSE_MAX_ITERATIONS, sparse_zone_qp
+
+DENSE_QP_ENTRIES = 1_000_000
+"""Largest ``m · n`` (entries of a zone's dense ``G``) solved by the dense methods; larger zones
+go to the sparse interior-point method."""
 
 
 class CollisionResolutionError(SimulationError):
@@ -39,18 +49,35 @@ class CollisionResolutionError(SimulationError):
         step: The step index.
         iterations: Iterations of the impact-zone loop that ran.
         zone_sizes: Vertex count of each zone at the end.
-        remaining: Impacts still present.
+        remaining: Impacts still present (0 when a zone's QP failed: see ``zone``).
         dump: Path of a ``torch.save`` file with the start/candidate positions for replay.
+        zone: For a zone QP that failed (iteration cap, accuracy), ``(index, vertices, impacts)``
+            of that zone in the pass; else ``None``.
     """
 
-    def __init__(self, step: int, iterations: int, zone_sizes: list[int], remaining: int, dump: str):
-        super().__init__(
-            step,
-            f"collision response failed: {remaining} impacts remain after {iterations} "
-            f"impact-zone iterations (zone sizes {zone_sizes[:10]}{'...' if len(zone_sizes) > 10 else ''}); "
-            f"state dumped to {dump}",
-        )
+    def __init__(
+        self, step: int, iterations: int, zone_sizes: list[int], remaining: int, dump: str,
+        *, zone: tuple[int, int, int] | None = None, reason: str | None = None,
+    ):
+        if zone is None:
+            what = (
+                f"{remaining} impacts remain after {iterations} impact-zone iterations "
+                f"(zone sizes {zone_sizes[:10]}{'...' if len(zone_sizes) > 10 else ''})"
+            )
+        else:
+            what = (
+                f"the QP of zone {zone[0]} ({zone[1]} vertices, {zone[2]} impacts) in impact-zone "
+                f"iteration {iterations} failed: {reason}"
+            )
+        super().__init__(step, f"collision response failed: {what}; state dumped to {dump}")
         self.step, self.iterations, self.zone_sizes, self.remaining, self.dump = step, iterations, zone_sizes, remaining, dump
+        self.zone = zone
+
+
+class CollisionFallbackWarning(UserWarning):
+    """A step's collision response used a fallback (rigid or frozen zone): those vertices do not
+    move as the zone QP would move them. Given once per rollout; ``Simulator.stats()["fallbacks"]``
+    lists every use."""
 
 
 @dataclass
@@ -61,9 +88,19 @@ class ResponseStats:
     zones: int = 0
     zone_iterations: int = 0
     qp_sizes: list[tuple[int, int]] = field(default_factory=list)
+    qp_solvers: list[str] = field(default_factory=list)  # "dense" or "sparse", one per qp_sizes entry
     rigid_zones: int = 0  # distinct cloth vertices moved rigidly or frozen by the fallbacks
+    fallbacks: list[str] = field(default_factory=list)  # each use of a fallback, in words
     detection_seconds: float = 0.0
     qp_seconds: float = 0.0
+
+
+class _ZoneQPFailure(Exception):
+    """A zone QP failed for another reason than infeasibility (``resolve_impacts`` reports it)."""
+
+    def __init__(self, zone: tuple[int, int, int], error: QPError):
+        super().__init__(str(error))
+        self.zone, self.error = zone, error
 
 
 @dataclass(frozen=True)
@@ -73,15 +110,18 @@ class ResponseSettings:
     Attributes:
         thickness: Impact thickness δ [m] (ARCSim's projection thickness): a resolved pair ends
             the step at least δ apart.
-        max_iterations: Impact-zone iterations before the rigid fallback.
+        max_iterations: Impact-zone iterations before the freeze fallback.
         backward: QP backward mode, ``"qr"`` or ``"kkt"``.
         time_gradient: Differentiate the impact times (``False``: the original code's cut).
+        qp_max_iterations: Cap on each zone QP solver's iterations (``None``: the dense methods'
+            ``10 m + 100`` and the sparse method's ``SPARSE_MAX_ITERATIONS``).
     """
 
     thickness: float
     max_iterations: int = 30
     backward: str = "qr"
     time_gradient: bool = True
+    qp_max_iterations: int | None = None
 
     @property
     def detection_thickness(self) -> float:
@@ -160,16 +200,26 @@ def resolve_impacts(
         zones = _zones(impacts, vertex_count)
         stats.zones = len(zones)
         clock = time.perf_counter()
-        z = _solve_zones(
-            x0, x_tilde, zones, impacts, ImpactGeometry.concatenate(geometry), obstacle1, mass, settings, stats, solved,
-            rigid,
-        )
+        try:
+            z = _solve_zones(
+                x0, x_tilde, zones, impacts, ImpactGeometry.concatenate(geometry), obstacle1, mass, settings, stats,
+                solved, rigid,
+            )
+        except _ZoneQPFailure as failure:
+            dump = _dump(step, x0, x_tilde, obstacle0, obstacle1, mass)
+            raise CollisionResolutionError(
+                step, iteration, [len(v) for v, _ in zones], 0, dump, zone=failure.zone, reason=str(failure.error)
+            ) from failure.error
         stats.qp_seconds += time.perf_counter() - clock
     # last resort: freeze (at their collision-free start positions) the zones still in contact
     zones = _zones(Impacts.concatenate(found + [pending]), vertex_count)
     frozen = torch.as_tensor(_zone_vertices_touched(pending, zones, vertex_count), device=z.device)
     z = torch.where(frozen[:, None], x0, z)
     stats.rigid_zones = int((rigid | frozen).sum())
+    stats.fallbacks.append(
+        f"froze {int(frozen.sum())} vertices at their start positions: impacts remained after "
+        f"{stats.zone_iterations} impact-zone iterations"
+    )
     end = torch.cat([z, obstacle1]).detach()
     remaining = detector.find(start.detach(), end, settings.detection_thickness)
     remaining = remaining.select(~_touching_at_start(remaining, start.detach()))
@@ -273,39 +323,70 @@ def _solve_zones(
     """Each zone's QP from the target ``x_tilde`` with all of the zone's impacts so far.
 
     ``solved`` maps a zone's impact indices to its solution [n, 3] from an earlier pass: a zone
-    whose impacts did not change has the same QP, so it is not solved again. A zone whose QP
-    cannot be solved moves rigidly (``_rigid_motion``), or is frozen at ``x0`` when it holds
-    vertices that moved rigidly on an earlier pass; ``rigid`` [V] marks those vertices (updated).
+    whose impacts did not change has the same QP, so it is not solved again. A zone whose
+    constraints are infeasible moves rigidly (``_rigid_motion``), or is frozen at ``x0`` when it
+    holds vertices that moved rigidly on an earlier pass; ``rigid`` [V] marks those vertices
+    (updated). A QP that fails otherwise raises ``_ZoneQPFailure``.
     """
     vertex_count = x_tilde.shape[0]
     updated = x_tilde
-    for zone_vertices, zone_impacts in zones:
+    for zone_index, (zone_vertices, zone_impacts) in enumerate(zones):
         index = torch.as_tensor(zone_vertices, device=x_tilde.device)
         key = zone_impacts.tobytes()
         if key in solved:
             updated = updated.index_copy(0, index, solved[key])
             continue
         rows = torch.as_tensor(zone_impacts, device=x_tilde.device)
-        n, m = 3 * len(zone_vertices), len(zone_impacts)
+        local = torch.full((vertex_count,), -1, dtype=torch.int64, device=x_tilde.device)
+        local[index] = torch.arange(index.shape[0], device=x_tilde.device)
+        constraints = zone_constraints(
+            impacts.select(rows), geometry.select(rows), local, obstacle1, settings.thickness, len(zone_vertices)
+        )
+        zone_mass = mass[index]
+        w = (zone_mass * (1.0 / zone_mass).mean()).repeat_interleave(3).to(torch.float64)
+        target = x_tilde[index].reshape(-1).to(torch.float64)
+        m, n = constraints.shape
         try:
-            # the kkt backward forms the (n + m) × (n + m) matrix
-            if m * n > DENSE_ENTRY_LIMIT or (settings.backward == "kkt" and (n + m) ** 2 > DENSE_ENTRY_LIMIT):
-                raise QPError("zone too large for the dense solvers", n=n, m=m, iterations=0, residual=float("inf"))
-            local = torch.full((vertex_count,), -1, dtype=torch.int64, device=x_tilde.device)
-            local[index] = torch.arange(index.shape[0], device=x_tilde.device)
-            g, h = zone_constraints(impacts.select(rows), geometry.select(rows), local, obstacle1, settings.thickness, len(zone_vertices))
-            zone_mass = mass[index]
-            w = (zone_mass * (1.0 / zone_mass).mean()).repeat_interleave(3)
-            target = x_tilde[index].reshape(-1).to(torch.float64)
-            solution = zone_qp(target, g.to(torch.float64), h.to(torch.float64), w.to(torch.float64), mode=settings.backward)
-            stats.qp_sizes.append((int(g.shape[1]), int(g.shape[0])))
-            solved[key] = solution.to(x_tilde.dtype).reshape(-1, 3)
-        except QPError:
+            solution, solver = _solve_zone(target, constraints, w, settings)
+        except QPError as error:
+            if not error.infeasible:
+                raise _ZoneQPFailure((zone_index, len(zone_vertices), m), error) from error
             again = bool(rigid[index].any())
             solved[key] = x0[index] if again else _rigid_motion(x0[index], x_tilde[index], mass[index])
             rigid[index] = True
+            stats.fallbacks.append(
+                f"{'froze' if again else 'moved rigidly'} a zone of {len(zone_vertices)} vertices "
+                f"({m} impacts): its constraints are infeasible"
+            )
+        else:
+            stats.qp_sizes.append((n, m))
+            stats.qp_solvers.append(solver)
+            solved[key] = solution.to(x_tilde.dtype).reshape(-1, 3)
         updated = updated.index_copy(0, index, solved[key])
     return updated
+
+
+def _solve_zone(target: torch.Tensor, constraints, w: torch.Tensor, settings: ResponseSettings) -> tuple[torch.Tensor, str]:
+    """One zone's QP, dense where it is small (and the kkt backward's (n + m)² matrix fits),
+    sparse otherwise or where the dense methods fail; returns the solution and ``"dense"`` or
+    ``"sparse"``. Raises ``QPError`` (infeasible, or the sparse method failed)."""
+    constraints = dataclasses.replace(
+        constraints, values=constraints.values.to(torch.float64), h=constraints.h.to(torch.float64)
+    )
+    m, n = constraints.shape
+    dense_fits = m * n <= DENSE_QP_ENTRIES and (settings.backward != "kkt" or (n + m) ** 2 <= DENSE_ENTRY_LIMIT)
+    if dense_fits:
+        try:
+            solution = zone_qp(
+                target, constraints.dense(), constraints.h, w, mode=settings.backward,
+                max_iterations=settings.qp_max_iterations,
+            )
+            return solution, "dense"
+        except QPError as error:
+            if error.infeasible:
+                raise
+    cap = SPARSE_MAX_ITERATIONS if settings.qp_max_iterations is None else settings.qp_max_iterations
+    return sparse_zone_qp(target, constraints, w, mode=settings.backward, max_iterations=cap), "sparse"
 
 
 def _rigid_motion(start: torch.Tensor, target: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:

@@ -32,6 +32,7 @@ from typing import Literal
 
 import numpy as np
 import scipy.linalg as sla
+import scipy.sparse as sp
 from scipy.linalg import lapack as _lapack
 import torch
 from torch.autograd.function import once_differentiable
@@ -53,11 +54,13 @@ class QPError(RuntimeError):
         reason: What went wrong.
         n: Number of variables (3 × free vertices of the zone).
         m: Number of constraints (impacts).
-        iterations: Active-set iterations done.
+        iterations: Iterations done.
         residual: Relative KKT residual of the last iterate (``inf`` where there is none).
+        infeasible: The constraints are inconsistent (no z satisfies them); otherwise the solver
+            failed (iteration cap, accuracy).
     """
 
-    def __init__(self, reason: str, *, n: int, m: int, iterations: int, residual: float):
+    def __init__(self, reason: str, *, n: int, m: int, iterations: int, residual: float, infeasible: bool = False):
         super().__init__(
             f"impact-zone QP (n={n} variables, m={m} constraints) failed after {iterations} "
             f"iterations: {reason} (relative KKT residual {residual:.3g})"
@@ -67,6 +70,7 @@ class QPError(RuntimeError):
         self.m = m
         self.iterations = iterations
         self.residual = residual
+        self.infeasible = infeasible
 
 
 @dataclass(frozen=True)
@@ -133,11 +137,19 @@ class QPGradient:
     system_size: int
 
 
-def _as_problem(x_tilde, w_diag, G, h) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Checked float64 copies of the problem data; raises ``ValueError`` naming the problem."""
+def _as_problem(x_tilde, w_diag, G, h) -> tuple[np.ndarray, np.ndarray, np.ndarray | sp.csr_matrix, np.ndarray]:
+    """Checked float64 copies of the problem data (a sparse ``G`` as CSR with sorted indices);
+    raises ``ValueError`` naming the problem."""
     x_tilde = np.asarray(x_tilde, dtype=np.float64)
     w_diag = np.asarray(w_diag, dtype=np.float64)
-    G = np.asarray(G, dtype=np.float64)
+    if sp.issparse(G):
+        G = sp.csr_matrix(G, dtype=np.float64)
+        G.sum_duplicates()
+        G.sort_indices()
+        G_values = G.data
+    else:
+        G = np.asarray(G, dtype=np.float64)
+        G_values = G
     h = np.asarray(h, dtype=np.float64)
     if x_tilde.ndim != 1 or x_tilde.shape[0] == 0:
         raise ValueError(f"x_tilde must have shape [n] with n >= 1, got {x_tilde.shape}")
@@ -149,7 +161,7 @@ def _as_problem(x_tilde, w_diag, G, h) -> tuple[np.ndarray, np.ndarray, np.ndarr
     m = G.shape[0]
     if h.shape != (m,):
         raise ValueError(f"h must have shape [{m}] (one entry per row of G), got {h.shape}")
-    for name, value in (("x_tilde", x_tilde), ("w_diag", w_diag), ("G", G), ("h", h)):
+    for name, value in (("x_tilde", x_tilde), ("w_diag", w_diag), ("G", G_values), ("h", h)):
         if not np.all(np.isfinite(value)):
             raise ValueError(f"{name} contains NaN or inf")
     if np.any(w_diag <= 0):
@@ -163,7 +175,7 @@ def kkt_residual(x_tilde, w_diag, G, h, z, lam) -> KKTResidual:
     Args:
         x_tilde: Target positions x̃ [n].
         w_diag: Positive weights w [n] (the diagonal of W).
-        G: Constraint matrix [m, n].
+        G: Constraint matrix [m, n], dense or SciPy sparse.
         h: Constraint offsets [m].
         z: Candidate positions [n].
         lam: Candidate multipliers [m].
@@ -177,12 +189,12 @@ def kkt_residual(x_tilde, w_diag, G, h, z, lam) -> KKTResidual:
     tiny = np.finfo(np.float64).tiny
     force = G.T @ lam
     stationarity = np.abs(w_diag * (z - x_tilde) + force).max() / max(
-        np.abs(w_diag * x_tilde).max(), np.abs(w_diag * z).max(), np.abs(G).T.dot(np.abs(lam)).max(), tiny
+        np.abs(w_diag * x_tilde).max(), np.abs(w_diag * z).max(), abs(G).T.dot(np.abs(lam)).max(), tiny
     )
     if G.shape[0] == 0:
         return KKTResidual(float(stationarity), 0.0, 0.0, 0.0)
     slack = G @ z + h
-    scale = max((np.abs(G) @ np.abs(z) + np.abs(h)).max(), tiny)
+    scale = max((abs(G) @ np.abs(z) + np.abs(h)).max(), tiny)
     lam_scale = max(np.abs(lam).max(), tiny)
     return KKTResidual(
         stationarity=float(stationarity),
@@ -271,11 +283,11 @@ this size); larger zones get the m × m dual."""
 
 DENSE_ENTRY_LIMIT = 25_000_000
 """Most entries (200 MB of float64) of a dense matrix the zone QP may form: ``G`` (m × n), the
-dual's m × m matrix, the least-distance method's QR. A larger zone is refused (``QPError``, and
-the impact-zone loop freezes it, its rigid fallback)."""
+dual's m × m matrix, the least-distance method's QR. A larger zone is refused (``QPError``; the
+impact-zone loop gives such zones to the sparse solver, ``response.sparse_qp``)."""
 
 
-def _solve_with_daqp(x_tilde, w_diag, G, h) -> "QPSolution | None":
+def _solve_with_daqp(x_tilde, w_diag, G, h, max_iterations: int) -> "QPSolution | None":
     """Solve with DAQP (Arnström et al., a maintained dual active-set QP solver), if it succeeds.
 
     DAQP is 50–100× faster than the Lawson–Hanson iterations below on zones with hundreds of
@@ -291,7 +303,7 @@ def _solve_with_daqp(x_tilde, w_diag, G, h) -> "QPSolution | None":
     n, m = G.shape[1], G.shape[0]
     if m == 0 or (n > _DAQP_PRIMAL_LIMIT and m * m > DENSE_ENTRY_LIMIT):
         return None
-    settings = dict(primal_tol=1e-12, dual_tol=1e-14)
+    settings = dict(primal_tol=1e-12, dual_tol=1e-14, iter_limit=max_iterations)
     bupper = np.full(m, 1e30)
     if n <= _DAQP_PRIMAL_LIMIT:
         _, _, exitflag, info = daqp.solve(
@@ -324,7 +336,7 @@ def solve_zone_qp(
 
     DAQP runs first (see ``_solve_with_daqp``; its ``iterations`` are then DAQP's); when it is
     missing, fails or is not accurate enough, the Lawson–Hanson method below runs, to which
-    ``tol`` and ``max_iterations`` apply.
+    ``tol`` applies. ``max_iterations`` caps both (each separately).
 
     Args:
         x_tilde: Target (pre-response) positions x̃ [n], m.
@@ -332,7 +344,7 @@ def solve_zone_qp(
         G: Constraint matrix [m, n] (one row per impact; rows may be zero or linearly dependent).
         h: Constraint offsets [m], m.
         tol: Optimality tolerance of the active-set method (a cosine, dimensionless).
-        max_iterations: Cap on active-set iterations; default ``10 m + 100``.
+        max_iterations: Cap on active-set iterations (DAQP's, then NNLS's); default ``10 m + 100``.
 
     Returns:
         The solution, with ``kkt_residual`` at most 1e-8 (typically ~1e-15).
@@ -350,7 +362,8 @@ def solve_zone_qp(
             f"zone too large for the dense solvers ({m} × {n} constraint matrix, limit {DENSE_ENTRY_LIMIT} entries)",
             n=n, m=m, iterations=0, residual=np.inf,
         )
-    fast = _solve_with_daqp(x_tilde, w_diag, G, h)
+    cap = 10 * m + 100 if max_iterations is None else max_iterations
+    fast = _solve_with_daqp(x_tilde, w_diag, G, h, cap)
     if fast is not None:
         return fast
     lam = np.zeros(m)
@@ -366,7 +379,7 @@ def solve_zone_qp(
             bad = int(np.flatnonzero((norms == 0.0) & (c > 0.0))[0])
             raise QPError(
                 f"infeasible: constraint {bad} has a zero row of G and h > 0 ({h[bad]:.3g})",
-                n=n, m=m, iterations=0, residual=np.inf,
+                n=n, m=m, iterations=0, residual=np.inf, infeasible=True,
             )
         live = np.flatnonzero(norms > 0.0)
         distance = c[live] / norms[live]
@@ -374,7 +387,6 @@ def solve_zone_qp(
             sigma = distance.max()
             top = sla.qr(A[:, live] / norms[live], mode="r", check_finite=False)[0][: min(n, live.size)]
             E = np.vstack([top, distance[None, :] / sigma])
-            cap = 10 * m + 100 if max_iterations is None else max_iterations
             u, iterations, converged = _nnls(E, tol=tol, max_iterations=cap)
             residual = E @ u
             residual[-1] -= 1.0
@@ -382,7 +394,7 @@ def solve_zone_qp(
             if rho <= _INFEASIBLE_RESIDUAL:
                 raise QPError(
                     "infeasible: the constraints are inconsistent (no z satisfies G z + h <= 0)",
-                    n=n, m=m, iterations=iterations, residual=np.inf,
+                    n=n, m=m, iterations=iterations, residual=np.inf, infeasible=True,
                 )
             lam[live] = sigma * u / rho / norms[live]
             if not converged:
@@ -489,7 +501,13 @@ def qr_adjoint(
     active_tol: float = 1e-12,
     rank_tol: float = 1e-10,
 ) -> QPGradient:
-    """``qp_backward_qr`` without the input checks (float64 arrays of a solved problem)."""
+    """``qp_backward_qr`` without the input checks (float64 arrays of a solved problem; a SciPy
+    sparse ``G`` goes to ``sparse_qp.sparse_qr_adjoint``, which returns ``G``'s gradient on its
+    pattern)."""
+    if sp.issparse(G):
+        from clothgrad.response.sparse_qp import sparse_qr_adjoint  # builds on this module
+
+        return sparse_qr_adjoint(sol, x_tilde, w_diag, G, h, grad_z, active_tol=active_tol, rank_tol=rank_tol)
     m = G.shape[0]
     inv_sqrt_w = 1.0 / np.sqrt(w_diag)
     q = grad_z * inv_sqrt_w
@@ -572,7 +590,12 @@ def qp_backward_kkt(sol: QPSolution, x_tilde, w_diag, G, h, grad_z) -> QPGradien
 def kkt_adjoint(
     sol: QPSolution, x_tilde: np.ndarray, w_diag: np.ndarray, G: np.ndarray, h: np.ndarray, grad_z: np.ndarray
 ) -> QPGradient:
-    """``qp_backward_kkt`` without the input checks (float64 arrays of a solved problem)."""
+    """``qp_backward_kkt`` without the input checks (float64 arrays of a solved problem; a SciPy
+    sparse ``G`` goes to ``sparse_qp.sparse_kkt_adjoint``)."""
+    if sp.issparse(G):
+        from clothgrad.response.sparse_qp import sparse_kkt_adjoint  # builds on this module
+
+        return sparse_kkt_adjoint(sol, x_tilde, w_diag, G, h, grad_z)
     n, m = x_tilde.shape[0], G.shape[0]
     lam, z = sol.lam, sol.z
     K = np.zeros((n + m, n + m))
@@ -657,6 +680,12 @@ def record_backwards() -> Iterator[list[RecordedBackward]]:
         _recordings[:] = [r for r in _recordings if r is not recorded]
 
 
+def record_backward(call: RecordedBackward) -> None:
+    """Add a backward call to every ``record_backwards`` block in progress."""
+    for recorded in _recordings:
+        recorded.append(call)
+
+
 class ZoneQP(torch.autograd.Function):
     """The zone QP as a differentiable map ``(x̃, G, h, w) ↦ z*`` (float64; solved on the CPU).
 
@@ -666,8 +695,11 @@ class ZoneQP(torch.autograd.Function):
     same call with keyword options.
     """
 
+    # The solution and problem data ride on a saved empty tensor, as the implicit solve's
+    # factorization does (see solver.linear._BlockSolve): freed with the saved tensors under
+    # checkpointing, recomputed for backward.
     @staticmethod
-    def forward(ctx, x_tilde, G, h, w_diag, mode, tol):  # type: ignore[override]
+    def forward(ctx, x_tilde, G, h, w_diag, mode, tol, max_iterations=None):  # type: ignore[override]
         if mode not in ADJOINTS:
             raise ValueError(f"mode must be one of {sorted(ADJOINTS)}, got {mode!r}")
         for name, value in (("x_tilde", x_tilde), ("G", G), ("h", h)):
@@ -680,25 +712,29 @@ class ZoneQP(torch.autograd.Function):
                 raise TypeError(f"w_diag must be a float64 torch tensor or a numpy array, got {w_diag.dtype}")
             w_diag = w_diag.detach().cpu().numpy()
         problem = (x_tilde.detach().cpu().numpy(), w_diag, G.detach().cpu().numpy(), h.detach().cpu().numpy())
-        ctx.sol = solve_zone_qp(*problem, tol=tol)
-        ctx.problem = problem
+        sol = solve_zone_qp(*problem, tol=tol, max_iterations=max_iterations)
+        carrier = torch.empty(0)
+        carrier.qp = (sol, problem)
+        ctx.save_for_backward(carrier)
         ctx.mode = mode
-        return torch.as_tensor(ctx.sol.z, dtype=x_tilde.dtype, device=x_tilde.device)
+        return torch.as_tensor(sol.z, dtype=x_tilde.dtype, device=x_tilde.device)
 
     # The adjoint is derived in the comment above qp_backward_qr (both modes solve the same system).
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_z):  # type: ignore[override]
+        (carrier,) = ctx.saved_tensors
+        sol, problem = carrier.qp
         grad = grad_z.detach().cpu().numpy()
-        for recorded in _recordings:
-            recorded.append(RecordedBackward(sol=ctx.sol, problem=ctx.problem, grad_z=grad.copy()))
-        grads = ADJOINTS[ctx.mode](ctx.sol, *ctx.problem, grad)
+        record_backward(RecordedBackward(sol=sol, problem=problem, grad_z=grad.copy()))
+        grads = ADJOINTS[ctx.mode](sol, *problem, grad)
         like = dict(dtype=grad_z.dtype, device=grad_z.device)
         return (
             torch.as_tensor(grads.x_tilde, **like),
             torch.as_tensor(grads.G, **like),
             torch.as_tensor(grads.h, **like),
             torch.as_tensor(grads.w_diag, **like) if ctx.w_is_tensor else None,
+            None,
             None,
             None,
         )
@@ -712,6 +748,7 @@ def zone_qp(
     *,
     mode: BackwardMode = "qr",
     tol: float = 1e-12,
+    max_iterations: int | None = None,
 ) -> torch.Tensor:
     """Solve the zone QP differentiably in ``x_tilde``, ``G``, ``h`` and ``w_diag`` (``ZoneQP``, keywords).
 
@@ -723,6 +760,7 @@ def zone_qp(
             a numpy array (a constant).
         mode: Backward method: ``"qr"`` (the paper's) or ``"kkt"`` (dense baseline).
         tol: Optimality tolerance of the forward active-set method.
+        max_iterations: Cap on the forward's active-set iterations (see ``solve_zone_qp``).
 
     Returns:
         The optimal positions z* [n], float64, on the device of ``x_tilde``.
@@ -732,4 +770,4 @@ def zone_qp(
         ValueError: Unknown mode, or bad shapes/values.
         QPError: See ``solve_zone_qp``.
     """
-    return ZoneQP.apply(x_tilde, G, h, w_diag, mode, tol)
+    return ZoneQP.apply(x_tilde, G, h, w_diag, mode, tol, max_iterations)

@@ -95,10 +95,27 @@ def test_the_original_64x64_pyramid_state_has_one_self_intersection():
         cg.Simulator(scene, initial_intersections="warn")
 
 
-def test_a_zone_too_large_for_the_dense_solvers_moves_rigidly(monkeypatch):
-    """A zone over the dense-matrix budget is not solved but moved rigidly (the rigid fallback):
-    a sheet dropped onto another moves with the resting one as one rigid body, shape kept, no
-    intersection, and the statistics say so."""
+def test_a_zone_above_the_dense_budget_is_solved_by_the_sparse_path(monkeypatch):
+    """A zone over the dense budget is solved exactly by the sparse interior-point method, not
+    moved rigidly: a sheet dropped onto another ends the step where the dense QPs put it (to the
+    QPs' accuracy), with no fallback and no intersection."""
+    import clothgrad.response.impact_zones as impact_zones
+
+    dense_sim, dense_xs = run(scenes.stacked_sheets(), 1)
+    assert set(dense_sim.stats()["qp_solvers"][0]) == {"dense"}
+    monkeypatch.setattr(impact_zones, "DENSE_QP_ENTRIES", 20)
+    sim, xs = run(scenes.stacked_sheets(), 1)
+    assert_no_intersections(sim, xs)
+    stats = sim.stats()
+    assert set(stats["qp_solvers"][0]) == {"sparse"} and stats["fallbacks"] == [[]] and stats["rigid_zones"] == [0]
+    assert stats["qp_sizes"] == dense_sim.stats()["qp_sizes"]
+    torch.testing.assert_close(xs, dense_xs, rtol=0, atol=1e-10)
+
+
+def test_an_infeasible_zone_moves_rigidly_and_is_reported(monkeypatch):
+    """The rigid fallback (a zone whose constraints are infeasible; here the QP is told so) moves
+    the zone as one rigid body, shape kept, no intersection; it is never silent: the rollout
+    warns once (``CollisionFallbackWarning``) and ``stats()["fallbacks"]`` lists the use."""
     import clothgrad.response.impact_zones as impact_zones
 
     moves = []
@@ -109,17 +126,49 @@ def test_a_zone_too_large_for_the_dense_solvers_moves_rigidly(monkeypatch):
         moves.append((start, moved))
         return moved
 
-    monkeypatch.setattr(impact_zones, "DENSE_ENTRY_LIMIT", 20)
+    def infeasible(target, constraints, w, settings):
+        m, n = constraints.shape
+        raise impact_zones.QPError("infeasible (test)", n=n, m=m, iterations=0, residual=float("inf"), infeasible=True)
+
     monkeypatch.setattr(impact_zones, "_rigid_motion", recording)
-    sim, xs = run(scenes.stacked_sheets(), 1)
+    monkeypatch.setattr(impact_zones, "_solve_zone", infeasible)
+    sim = cg.Simulator(scenes.stacked_sheets())
+    with pytest.warns(cg.CollisionFallbackWarning, match="moved rigidly a zone of") as warned:
+        xs = sim.rollout(2)
+    assert len([w for w in warned if issubclass(w.category, cg.CollisionFallbackWarning)]) == 1
     assert_no_intersections(sim, xs)
-    start, moved = moves[-1]
-    assert start.shape[0] == sim.stats()["rigid_zones"][0] > 30
+    stats = sim.stats()
+    assert any("infeasible" in use for use in stats["fallbacks"][0])
+    start, moved = moves[0]
+    assert start.shape[0] <= stats["rigid_zones"][0] and start.shape[0] > 30
     assert float((moved - start).norm(dim=1).min()) > 1e-4, "the zone moved, it was not frozen"
     torch.testing.assert_close(torch.cdist(moved, moved), torch.cdist(start, start))
-    # every rigidly moved vertex is in the step's result (cdist itself rounds at ~1e-9)
-    assert float(torch.cdist(moved, xs[1]).min(1).values.max()) < 1e-8, "the step kept the rigid motion"
-    assert sim.stats()["qp_sizes"] == [[]]
+    assert stats["qp_sizes"][0] == []
+
+
+def test_a_qp_at_its_iteration_cap_raises_naming_the_step_and_zone():
+    """No solver loop runs unbounded: a zone QP that reaches its iteration cap (here 1, dense and
+    sparse path) raises ``CollisionResolutionError`` naming the step and the zone, instead of a
+    fallback or an endless solve."""
+    import clothgrad.response.impact_zones as impact_zones
+
+    sim = cg.Simulator(scenes.stacked_sheets())
+    for dense_entries in (impact_zones.DENSE_QP_ENTRIES, 0):
+        settings = dataclasses.replace(sim._response, qp_max_iterations=1)
+        x0 = sim.initial_state().x
+        x_tilde = x0 + sim.dt * sim.initial_state().v
+        obstacles = sim.obstacle_vertices(0)
+        mass = sim.params.density * sim.model.vertex_area
+        original = impact_zones.DENSE_QP_ENTRIES
+        impact_zones.DENSE_QP_ENTRIES = dense_entries
+        try:
+            with pytest.raises(cg.CollisionResolutionError, match=r"at step 7: .*the QP of zone 0 \(\d+ vertices, \d+ impacts\)") as failure:
+                impact_zones.resolve_impacts(sim._detector, x0, x_tilde, obstacles, obstacles, mass, settings, step=7)
+        finally:
+            impact_zones.DENSE_QP_ENTRIES = original
+        error = failure.value
+        assert error.step == 7 and error.zone[0] == 0 and error.zone[2] > 1
+        assert "iteration cap 1 reached" in str(error)
 
 
 def test_rigid_motion_keeps_shape_and_momentum():

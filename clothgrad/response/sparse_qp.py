@@ -1,0 +1,453 @@
+"""Zone QPs too large for dense matrices: a sparse interior-point solve and sparse backward modes.
+
+The problem is the zone QP of ``response.qp``,
+
+    minimize ½ (z − x̃)ᵀ W (z − x̃)   subject to   G z + h ≤ 0,
+
+with ``G`` a SciPy sparse matrix [m, n] (an impact row has at most 12 nonzeros). A crumpled 64 × 64
+cloth makes zones of n ≈ 3,000–8,000 coordinates and m ≈ 14,000–96,000 impacts, where the dense
+solvers would need a 43M–790M-entry ``G`` and DAQP's dual an m × m matrix.
+
+**Forward.** Mehrotra's predictor–corrector primal–dual interior-point method (Nocedal & Wright,
+*Numerical Optimization*, §16.6) with slacks ``s = −(G z + h) ≥ 0`` and multipliers ``λ ≥ 0``. Each
+Newton system is reduced to the coordinates:
+
+    (W + δ₁ I + Gᵀ (S Λ⁻¹ + δ₂ I)⁻¹ G) dz = …,
+
+an n × n sparse symmetric positive definite matrix factorized by CHOLMOD (symbolic analysis once per
+problem). The small regularizations δ₁, δ₂ keep it well conditioned when dependent constraints are
+active and ``S Λ⁻¹ → 0`` (without them the plain normal equations stall at a relative KKT residual
+of ~2e-10 on the 64 × 64 pyramid's zones); iterative refinement against the unregularized Newton
+system recovers the exact step (the approach of Clarabel and OSQP). On the pyramid's zones it reaches
+a relative KKT residual of ~1e-12 in 21–26 iterations, where Clarabel's full KKT factorization takes
+9 s for the same zone (n = 3,090, m = 13,867). Multipliers of inactive constraints (slack above
+multiplier, in relative terms) are then set to exactly 0, and the result is accepted with the
+dense path's test (relative KKT residual ≤ 1e-10). Infeasible constraints make the multipliers
+grow without bound; ``λ / Σλ`` is then a Farkas certificate (``Gᵀ y ≈ 0``, ``hᵀ y > 0``), and the
+solve raises an infeasible ``QPError``.
+
+**Backward.** The kept (active) constraints couple only the coordinates they touch: the adjoint
+system of the QR method (comment above ``qp_backward_qr``) splits into independent blocks, one per
+connected component of the kept constraints, each solved by the dense QR method on its own small
+block (``qr_adjoint``; on the pyramid's largest zone 30 components, the largest 961 constraints).
+The KKT baseline solves the paper's eq. 13 as one sparse system (SuperLU), or, where that matrix is
+singular (dependent active constraints), per component by the dense baseline.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+import torch
+from scipy.sparse.csgraph import connected_components
+from torch.autograd.function import once_differentiable
+
+from clothgrad.response.constraints import ZoneConstraints
+from clothgrad.response.qp import (
+    ADJOINTS,
+    BackwardMode,
+    QPError,
+    QPGradient,
+    QPSolution,
+    RecordedBackward,
+    _as_problem,
+    kkt_adjoint,
+    kkt_residual,
+    qr_adjoint,
+    record_backward,
+)
+from clothgrad.solver.cholesky import CholeskyPattern, cholesky_solve
+
+SPARSE_MAX_ITERATIONS = 100
+"""Default cap on interior-point iterations (the pyramid's zones need 21–26)."""
+
+_TARGET_RESIDUAL = 1e-14
+_ACCEPTED_RESIDUAL = 1e-10
+_STALL = 3
+"""Iterations without halving the residual after which an accepted residual is final."""
+_REGULARIZATION = 1e-9
+"""δ₁ = 1e-9 · max w and δ₂ = 1e-9 / max w (relative to the problem's own scales)."""
+_REFINEMENTS = 10
+_REFINED = 1e-14
+"""Iterative refinement of a Newton step stops at this residual relative to its right-hand side
+(or at 1e-3 of the current relative KKT residual, if larger)."""
+_STEP_TO_BOUNDARY = 0.995
+_ACTIVE_RATIO = 1e3
+"""An active constraint's multiplier exceeds its slack this many times (both relative; see ``_active_set``)."""
+_DIVERGENCE = 1e12
+"""Multipliers this many times their start are taken as diverging (a test for infeasibility)."""
+
+
+def solve_sparse_zone_qp(x_tilde, w_diag, G, h, *, max_iterations: int = SPARSE_MAX_ITERATIONS) -> QPSolution:
+    """Solve the zone QP with a sparse ``G`` by the interior-point method above.
+
+    Args:
+        x_tilde: Target positions x̃ [n], m.
+        w_diag: Positive weights w [n].
+        G: Constraint matrix [m, n], SciPy sparse.
+        h: Constraint offsets [m], m.
+        max_iterations: Cap on interior-point iterations.
+
+    Returns:
+        The solution (``iterations``: interior-point iterations), relative KKT residual ≤ 1e-10.
+
+    Raises:
+        ValueError: Wrong shapes, NaN/inf, or non-positive weights.
+        QPError: Infeasible constraints (``infeasible=True``), the iteration cap, or a result less
+            accurate than 1e-10.
+    """
+    if not sp.issparse(G):
+        raise TypeError(f"G must be a SciPy sparse matrix, got {type(G).__name__}")
+    x_tilde, w_diag, G, h = _as_problem(x_tilde, w_diag, G, h)
+    m, n = G.shape
+    lam = np.zeros(m)
+    if m == 0:
+        return QPSolution(z=x_tilde.copy(), lam=lam, active=lam > 0, iterations=0, kkt_residual=0.0)
+    row_nonzeros = np.diff(G.indptr)
+    empty = row_nonzeros == 0
+    if np.any(empty & (h > 0)):
+        bad = int(np.flatnonzero(empty & (h > 0))[0])
+        raise QPError(
+            f"infeasible: constraint {bad} has a zero row of G and h > 0 ({h[bad]:.3g})",
+            n=n, m=m, iterations=0, residual=np.inf, infeasible=True,
+        )
+    live = np.flatnonzero(~empty)
+    z, lam_live, iterations = _interior_point(x_tilde, w_diag, G[live], h[live], max_iterations)
+    lam[live] = lam_live
+    residual = kkt_residual(x_tilde, w_diag, G, h, z, lam).max
+    if residual > _ACCEPTED_RESIDUAL:
+        raise QPError(
+            "interior-point solution not accurate enough", n=n, m=m, iterations=iterations, residual=residual
+        )
+    active = _active_set(G, h, z, lam, abs(G))
+    return QPSolution(z=z, lam=lam, active=active, iterations=iterations, kkt_residual=residual)
+
+
+class _NormalMatrix:
+    """``W + δ₁ I + Gᵀ D G`` for changing diagonal ``D`` on a fixed pattern, factorized by CHOLMOD.
+
+    Its lower triangle is a sum over the rows j of G of ``D_j g_ja g_jb`` (a ≥ b): the products of
+    every row's nonzero pairs and their places in the matrix are computed once.
+    """
+
+    def __init__(self, G: sp.csr_matrix, diagonal: np.ndarray):
+        m, n = G.shape
+        counts = np.diff(G.indptr)
+        width = int(counts.max(initial=0))
+        # the rows padded to one width: slot k of row j is its k-th nonzero (sorted by column)
+        slot = np.arange(width)
+        valid = slot[None, :] < counts[:, None]
+        entry = np.where(valid, G.indptr[:-1, None] + slot[None, :], 0)
+        first, second = np.tril_indices(width)  # slot pairs with first >= second: column a >= b
+        pair_valid = valid[:, first] & valid[:, second]
+        pair_first, pair_second = entry[:, first][pair_valid], entry[:, second][pair_valid]
+        keys = np.concatenate([G.indices[pair_first] * n + G.indices[pair_second], np.arange(n) * (n + 1)])
+        unique, target = np.unique(keys, return_inverse=True)
+        self._pattern = CholeskyPattern(unique // n, unique % n, n)
+        self._target = target[: pair_first.size]
+        self._diagonal_target = target[pair_first.size :]
+        self._pair_row = np.broadcast_to(np.arange(m)[:, None], pair_valid.shape)[pair_valid]
+        self._pair_product = G.data[pair_first] * G.data[pair_second]
+        self._size = unique.size
+        self._diagonal = diagonal
+        self._factor = self._pattern.analyse()
+
+    def factorize(self, weights: np.ndarray) -> None:
+        """Factorize ``diag(self._diagonal) + Gᵀ diag(weights) G``."""
+        values = np.bincount(self._target, weights=weights[self._pair_row] * self._pair_product, minlength=self._size)
+        values[self._diagonal_target] += self._diagonal
+        self._pattern.load(values[self._pattern.order])
+        self._pattern.factorize(self._factor)
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        return cholesky_solve(self._factor, rhs)
+
+
+def _interior_point(x_tilde, w, G: sp.csr_matrix, h, max_iterations: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """Mehrotra's predictor–corrector method on rows of G that are not zero; returns (z, λ, iterations)."""
+    m, n = G.shape
+    Gt = G.T.tocsr()
+    abs_G, abs_Gt = abs(G), abs(Gt)
+    z = x_tilde.copy()
+    violation = G @ z + h
+    scale = max(float(np.abs(violation).max()), np.finfo(np.float64).tiny)
+    s = np.maximum(-violation, 0.0) + scale
+    lam = np.full(m, scale * float(w.mean()))
+    start = float(lam.max())
+    delta_z = _REGULARIZATION * float(w.max())
+    delta_lam = _REGULARIZATION / float(w.max())
+    normal = _NormalMatrix(G, w + delta_z)
+    mu_start = s @ lam / m
+    residuals = []
+    for iteration in range(max_iterations + 1):
+        dual = w * (z - x_tilde) + Gt @ lam
+        primal = G @ z + h + s
+        residuals.append(_relative_residual(x_tilde, w, G, h, z, lam, abs_G, abs_Gt))
+        # done at the target, or once an acceptable residual stops falling (rounding)
+        stalled = len(residuals) > _STALL and residuals[-1] > 0.5 * residuals[-1 - _STALL]
+        if residuals[-1] <= _TARGET_RESIDUAL or (stalled and residuals[-1] <= _ACCEPTED_RESIDUAL):
+            return z, lam, iteration
+        if float(lam.max()) > _DIVERGENCE * start:
+            _raise_if_infeasible(G, Gt, h, lam, m, n, iteration)
+        if iteration == max_iterations:
+            break
+        mu = s @ lam / m
+        slack_ratio = s / lam
+        weights = 1.0 / (slack_ratio + delta_lam)
+        normal.factorize(weights)
+
+        # an inexact Newton step is enough far from the solution
+        accuracy = max(_REFINED, 1e-3 * residuals[-1])
+
+        def newton(complementarity: np.ndarray):
+            # W dz + Gᵀ dλ = −r_d,  G dz − (S/Λ) dλ = −r_p + r_c/λ,  ds = −r_p − G dz
+            b1, b2 = -dual, -primal + complementarity / lam
+            size1, size2 = accuracy * np.abs(b1).max(), accuracy * np.abs(b2).max()
+            dz, dl = np.zeros(n), np.zeros(m)
+            e1, e2 = b1, b2
+            for _ in range(_REFINEMENTS):
+                cz = normal.solve(e1 + Gt @ (weights * e2))
+                dz += cz
+                dl += weights * (G @ cz - e2)
+                e1 = b1 - w * dz - Gt @ dl
+                e2 = b2 - G @ dz + slack_ratio * dl
+                if np.abs(e1).max() <= size1 and np.abs(e2).max() <= size2:
+                    break
+            return dz, dl, -primal - G @ dz
+
+        dz, dl, ds = newton(lam * s)
+        step = min(_step_to_boundary(s, ds), _step_to_boundary(lam, dl))
+        mu_affine = (s + step * ds) @ (lam + step * dl) / m
+        sigma = (mu_affine / mu) ** 3
+        dz, dl, ds = newton(lam * s + dl * ds - sigma * mu)
+        # close to the solution the full step is nearly safe; a fixed fraction would stall there
+        fraction = _STEP_TO_BOUNDARY if mu > 1e-8 * mu_start else 1.0 - 1e-5
+        step = fraction * min(_step_to_boundary(s, ds), _step_to_boundary(lam, dl))
+        z += step * dz
+        lam += step * dl
+        s += step * ds
+    _raise_if_infeasible(G, Gt, h, lam, m, n, max_iterations)
+    residual = _relative_residual(x_tilde, w, G, h, z, lam, abs_G, abs_Gt)
+    raise QPError(f"iteration cap {max_iterations} reached", n=n, m=m, iterations=max_iterations, residual=residual)
+
+
+def _step_to_boundary(value: np.ndarray, change: np.ndarray) -> float:
+    """Largest α ≤ 1 with ``value + α change >= 0`` (``value > 0``)."""
+    falling = change < 0
+    if not np.any(falling):
+        return 1.0
+    return min(1.0, float((-value[falling] / change[falling]).min()))
+
+
+def _relative_residual(x_tilde, w, G, h, z, lam, abs_G, abs_Gt) -> float:
+    """``kkt_residual(...).max`` with ``|G|`` precomputed (the interior point's stopping test)."""
+    tiny = np.finfo(np.float64).tiny
+    stationarity = np.abs(w * (z - x_tilde) + G.T @ lam).max() / max(
+        np.abs(w * x_tilde).max(), np.abs(w * z).max(), (abs_Gt @ np.abs(lam)).max(), tiny
+    )
+    slack = G @ z + h
+    scale = max((abs_G @ np.abs(z) + np.abs(h)).max(), tiny)
+    lam_scale = max(np.abs(lam).max(), tiny)
+    return float(max(
+        stationarity,
+        np.maximum(slack, 0.0).max() / scale,
+        np.maximum(-lam, 0.0).max() / lam_scale,
+        np.abs(lam * slack).max() / (lam_scale * scale),
+    ))
+
+
+def _active_set(G, h, z, lam, abs_G) -> np.ndarray:
+    """The active constraints of an interior-point solution, bool [m].
+
+    Each constraint has a tiny slack (relative to the constraint scale) and a multiplier that is
+    not (relative to the largest), or the other way round, or, where it is degenerate (touching
+    with a zero multiplier), both at the square root of the duality gap. Active are those whose
+    relative multiplier exceeds their relative slack ``_ACTIVE_RATIO`` times; degenerate ones
+    count as inactive, the dense path's convention (their one-sided derivative is the inactive
+    one). The backward modes use the multipliers of these alone: a kept constraint enters the
+    QR method's projection however small its multiplier. (Setting the others' multipliers, about
+    1e-10 of the largest, to 0 in the solution itself would move its stationarity by about that
+    much: the solution keeps them, and its residual is the interior point's.)
+    """
+    slack = np.maximum(-(G @ z + h), 0.0)
+    scale = max((abs_G @ np.abs(z) + np.abs(h)).max(), np.finfo(np.float64).tiny)
+    relative_lam = lam / max(lam.max(), np.finfo(np.float64).tiny)
+    return relative_lam > _ACTIVE_RATIO * slack / scale
+
+
+def _raise_if_infeasible(G, Gt, h, lam, m: int, n: int, iterations: int) -> None:
+    """Raise an infeasible ``QPError`` when ``y = λ / Σλ`` is a Farkas certificate: ``y >= 0``,
+    ``Gᵀ y ≈ 0`` (relative to ``|G|ᵀ y``) and ``hᵀ y > 0`` prove that no z has ``G z + h <= 0``."""
+    y = np.maximum(lam, 0.0)
+    y = y / y.sum()
+    combined = np.abs(Gt @ y).max()
+    size = (abs(Gt) @ y).max()
+    if combined <= 1e-8 * size and h @ y > 1e-8 * (np.abs(h) @ y):
+        raise QPError(
+            "infeasible: the constraints are inconsistent (no z satisfies G z + h <= 0)",
+            n=n, m=m, iterations=iterations, residual=np.inf, infeasible=True,
+        )
+
+
+def _components(G_kept: sp.csr_matrix) -> tuple[int, np.ndarray]:
+    """Connected components of kept constraints that share a coordinate: (count, label [k])."""
+    k, n = G_kept.shape
+    incidence = sp.csr_matrix((np.ones(G_kept.nnz), G_kept.indices, G_kept.indptr), shape=(k, n))
+    graph = sp.bmat([[None, incidence], [incidence.T, None]], format="csr")
+    count, label = connected_components(graph, directed=False)
+    return count, label[:k]
+
+
+def _block_adjoints(adjoint, sol: QPSolution, lam, x_tilde, w, G: sp.csr_matrix, h, grad_z, kept: np.ndarray) -> QPGradient:
+    """A dense adjoint applied to each connected component of the kept constraints (multipliers
+    ``lam``).
+
+    Coordinates that no kept constraint touches have ``d_z = ḡ / w``; the constraints that are not
+    kept have zero gradient. ``G``'s gradient is returned on G's own pattern (a CSR matrix).
+    """
+    dz = grad_z / w
+    grad_h = np.zeros(G.shape[0])
+    grad_G = sp.csr_matrix((np.zeros(G.nnz), G.indices.copy(), G.indptr.copy()), shape=G.shape)
+    system_size = 0
+    if kept.size:
+        G_kept = G[kept]
+        count, label = _components(G_kept)
+        order = np.argsort(label, kind="stable")
+        bounds = np.searchsorted(label[order], np.arange(count + 1))
+        for c in range(count):
+            rows = kept[order[bounds[c] : bounds[c + 1]]]
+            block = G[rows]
+            cols = np.unique(block.indices)
+            dense = block[:, cols].toarray()
+            part = QPSolution(z=sol.z[cols], lam=lam[rows], active=lam[rows] > 0, iterations=0, kkt_residual=sol.kkt_residual)
+            result = adjoint(part, x_tilde[cols], w[cols], dense, h[rows], grad_z[cols])
+            dz[cols] = result.x_tilde / w[cols]
+            grad_h[rows] = result.h
+            system_size += result.system_size
+            # this component's rows of grad_G, read at G's nonzeros (G[rows] keeps their order)
+            entry_rows = np.repeat(np.arange(rows.size), np.diff(block.indptr))
+            grad_G.data[_row_entries(G.indptr, rows)] = result.G[entry_rows, np.searchsorted(cols, block.indices)]
+    return QPGradient(x_tilde=w * dz, G=grad_G, h=grad_h, w_diag=-dz * (sol.z - x_tilde), system_size=system_size)
+
+
+def _row_entries(indptr: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Positions in a CSR matrix's data of all entries of ``rows``, row after row."""
+    lengths = indptr[rows + 1] - indptr[rows]
+    offsets = np.repeat(indptr[rows] - (np.cumsum(lengths) - lengths), lengths)
+    return offsets + np.arange(lengths.sum())
+
+
+def sparse_qr_adjoint(sol: QPSolution, x_tilde, w, G: sp.csr_matrix, h, grad_z, *, active_tol: float = 1e-12, rank_tol: float = 1e-10) -> QPGradient:
+    """The QR backward (``qr_adjoint``) of a sparse zone QP, one dense block per component of the
+    kept constraints (those of ``sol.active`` with ``λ_j > active_tol · max λ``); ``system_size``
+    is the sum of the blocks' ranks."""
+    lam = np.where(sol.active, sol.lam, 0.0)
+    kept = np.flatnonzero(lam > active_tol * lam.max()) if lam.size else np.zeros(0, dtype=np.int64)
+
+    def block_qr(part, *problem):
+        return qr_adjoint(part, *problem, active_tol=0.0, rank_tol=rank_tol)
+
+    return _block_adjoints(block_qr, sol, lam, x_tilde, w, G, h, grad_z, kept)
+
+
+def sparse_kkt_adjoint(sol: QPSolution, x_tilde, w, G: sp.csr_matrix, h, grad_z) -> QPGradient:
+    """The KKT baseline of a sparse zone QP: eq. 13's (n + m) × (n + m) system (as ``kkt_adjoint``,
+    with the multipliers of ``sol.active``) by SuperLU; where that matrix is singular, per component of the constraints with λ > 0 by the
+    dense baseline (constraints with λ = 0 have zero gradient there: their rows of the adjoint
+    system only fix their own d_λ). ``system_size`` is n + m."""
+    n, m = x_tilde.shape[0], G.shape[0]
+    lam, z = np.where(sol.active, sol.lam, 0.0), sol.z
+    slack = G @ z + h
+    K = sp.bmat(
+        [[sp.diags(w), (G.multiply(lam[:, None])).T], [G, sp.diags(slack)]], format="csc"
+    )
+    rhs = np.concatenate([grad_z, np.zeros(m)])
+    try:
+        adjoint = spla.splu(K).solve(rhs)
+    except RuntimeError:  # SuperLU: "Factor is exactly singular"
+        adjoint = None
+    # singular to working precision shows in the residual (the dense baseline reads it off gecon)
+    if adjoint is None or not np.all(np.isfinite(adjoint)) or np.abs(K @ adjoint - rhs).max() > 1e-10 * (
+        abs(K) @ np.abs(adjoint) + np.abs(rhs)
+    ).max():
+        result = _block_adjoints(kkt_adjoint, sol, lam, x_tilde, w, G, h, grad_z, np.flatnonzero(lam > 0))
+        return QPGradient(x_tilde=result.x_tilde, G=result.G, h=result.h, w_diag=result.w_diag, system_size=n + m)
+    d_z, mu = adjoint[:n], lam * adjoint[n:]
+    # −μ z*ᵀ − λ d_zᵀ at G's nonzeros
+    rows = np.repeat(np.arange(m), np.diff(G.indptr))
+    data = -mu[rows] * z[G.indices] - lam[rows] * d_z[G.indices]
+    grad_G = sp.csr_matrix((data, G.indices.copy(), G.indptr.copy()), shape=G.shape)
+    return QPGradient(x_tilde=w * d_z, G=grad_G, h=-mu, w_diag=-d_z * (z - x_tilde), system_size=n + m)
+
+
+class SparseZoneQP(torch.autograd.Function):
+    """The zone QP with a sparse ``G`` as a differentiable map ``(x̃, G's nonzeros, h, w) ↦ z*``
+    (float64; solved on the CPU). ``sparse_zone_qp`` is the call with keywords."""
+
+    # The solution and problem data ride on a saved empty tensor, as the implicit solve's
+    # factorization does (see solver.linear._BlockSolve): freed with the saved tensors under
+    # checkpointing, recomputed for backward.
+    @staticmethod
+    def forward(ctx, x_tilde, values, h, w_diag, structure, mode, max_iterations):  # type: ignore[override]
+        indptr, indices, shape = structure
+        G = sp.csr_matrix((values.detach().cpu().numpy(), indices, indptr), shape=shape)
+        problem = (x_tilde.detach().cpu().numpy(), w_diag.detach().cpu().numpy(), G, h.detach().cpu().numpy())
+        sol = solve_sparse_zone_qp(*problem, max_iterations=max_iterations)
+        carrier = torch.empty(0)
+        carrier.qp = (sol, problem)
+        ctx.save_for_backward(carrier)
+        ctx.mode = mode
+        return torch.as_tensor(sol.z, dtype=x_tilde.dtype, device=x_tilde.device)
+
+    # The adjoint is derived above qp.qp_backward_qr; the sparse modes split it by components.
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_z):  # type: ignore[override]
+        (carrier,) = ctx.saved_tensors
+        sol, problem = carrier.qp
+        grad = grad_z.detach().cpu().numpy()
+        record_backward(RecordedBackward(sol=sol, problem=problem, grad_z=grad.copy()))
+        grads = ADJOINTS[ctx.mode](sol, *problem, grad)
+        like = dict(dtype=grad_z.dtype, device=grad_z.device)
+        return (
+            torch.as_tensor(grads.x_tilde, **like),
+            torch.as_tensor(grads.G.data, **like),
+            torch.as_tensor(grads.h, **like),
+            torch.as_tensor(grads.w_diag, **like),
+            None,
+            None,
+            None,
+        )
+
+
+def sparse_zone_qp(
+    x_tilde: torch.Tensor,
+    constraints: ZoneConstraints,
+    w_diag: torch.Tensor,
+    *,
+    mode: BackwardMode = "qr",
+    max_iterations: int = SPARSE_MAX_ITERATIONS,
+) -> torch.Tensor:
+    """Solve a zone QP given by its constraints' nonzeros, differentiably (``SparseZoneQP``).
+
+    Args:
+        x_tilde: Target positions x̃ [n], float64, m.
+        constraints: ``G`` (by its nonzeros, float64) and ``h`` [m].
+        w_diag: Positive weights w [n], float64 (differentiated).
+        mode: Backward method: ``"qr"`` (the paper's, per component) or ``"kkt"`` (eq. 13, sparse).
+        max_iterations: Cap on interior-point iterations.
+
+    Returns:
+        The optimal positions z* [n], float64, on the device of ``x_tilde``.
+
+    Raises:
+        QPError: See ``solve_sparse_zone_qp``.
+    """
+    if mode not in ADJOINTS:
+        raise ValueError(f"mode must be one of {sorted(ADJOINTS)}, got {mode!r}")
+    m, n = constraints.shape
+    rows = constraints.rows.cpu().numpy()
+    indptr = np.searchsorted(rows, np.arange(m + 1)).astype(np.int64)
+    structure = (indptr, constraints.columns.cpu().numpy(), (m, n))
+    return SparseZoneQP.apply(x_tilde, constraints.values, constraints.h, w_diag, structure, mode, max_iterations)
