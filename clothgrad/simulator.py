@@ -20,6 +20,7 @@ from clothgrad.model import Model
 from clothgrad.scene.spec import Scene
 from clothgrad.solver.implicit_euler import StepInputs, implicit_euler_step
 from clothgrad.solver.linear import LinearSolver
+from clothgrad.solver.patterns import GrowingPattern
 from clothgrad.state import PARAM_SHAPES, Params, State
 from clothgrad.validation import check_tensor
 
@@ -85,6 +86,7 @@ class Simulator:
         self.contact_gradients = contact_gradients
         self.model = Model(scene, dtype=dtype, device=self.device)
         self._linear_solver = LinearSolver()
+        self._contact_pattern = GrowingPattern(self.model.pattern)
         self.collisions_enabled = "collision" not in scene.disable
         self._detector = ImpactDetector(self.model.primitives) if self.collisions_enabled else None
         self._response = ResponseSettings(
@@ -260,7 +262,10 @@ class Simulator:
         done = 0
         while done < num_steps:
             count = min(segment, num_steps - done)
-            run = _Segment(self, done, count, forces, handle_targets, obstacle_vertices, state.step)
+            run = _Segment(
+                self, done, count, forces, handle_targets, obstacle_vertices, state.step,
+                recomputed=checkpoint_every is not None,
+            )
             if checkpoint_every is None:
                 xs, v = run(state.x, state.v, *params.tensors())
             else:
@@ -273,8 +278,10 @@ class Simulator:
     # ------------------------------------------------------------------------------ internals
     def _step(
         self, state: State, params: Params, forces: torch.Tensor | None, handle_targets: torch.Tensor | None,
-        obstacle_vertices: torch.Tensor | None = None,
+        obstacle_vertices: torch.Tensor | None = None, *, recomputed: bool = False,
     ) -> State:
+        # a step that checkpointing recomputes in backward must repeat its forward exactly: its
+        # contact pattern is then its own (static + its blocks), not the one kept between steps
         n = state.step
         if forces is not None:
             check_tensor("forces", forces, (self.num_vertices, 3), dtype=self.dtype, device=self.device)
@@ -298,6 +305,7 @@ class Simulator:
             obstacle_velocities=obstacle_velocity,
             contact_gradients=self.contact_gradients == "full",
             linear_solver=self._linear_solver,
+            contact_pattern=None if recomputed else self._contact_pattern,
         )
         clock = time.perf_counter()
         try:
@@ -454,15 +462,16 @@ class _Segment:
     """A run of consecutive steps as a function of tensors (what checkpointing recomputes).
 
     ``offset`` indexes the rollout's schedules (forces, targets); ``start`` is the absolute step
-    count of the segment's first state.
+    count of the segment's first state; ``recomputed``: checkpointing runs it again in backward.
     """
 
     def __init__(
         self, sim: Simulator, offset: int, count: int, forces: ForceSchedule, targets: TargetSchedule,
-        obstacles: ObstacleSchedule, start: int,
+        obstacles: ObstacleSchedule, start: int, *, recomputed: bool,
     ):
         self.sim, self.offset, self.count = sim, offset, count
         self.forces, self.targets, self.obstacles, self.start = forces, targets, obstacles, start
+        self.recomputed = recomputed
 
     def __call__(self, x: torch.Tensor, v: torch.Tensor, *param_tensors: torch.Tensor):
         params = Params.from_tensors(param_tensors)
@@ -482,6 +491,6 @@ class _Segment:
                 self.sim._check_obstacles(o, 1)
             else:
                 o = None if self.obstacles is None else self.obstacles[k : k + 2]
-            state = self.sim._step(state, params, f, t, o)
+            state = self.sim._step(state, params, f, t, o, recomputed=self.recomputed)
             xs.append(state.x)
         return torch.stack(xs), state.v

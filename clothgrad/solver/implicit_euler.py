@@ -23,6 +23,7 @@ from clothgrad.forces.wind import wind_forces
 from clothgrad.model import Model
 from clothgrad.solver.blocks import block_matvec
 from clothgrad.solver.linear import LinearSolver, block_solve
+from clothgrad.solver.patterns import GrowingPattern
 from clothgrad.state import Params
 
 
@@ -42,6 +43,7 @@ class StepInputs:
             blocks are constants of the backward pass, the original code's cut).
         linear_solver: Factorizes the implicit matrix (keeps its symbolic analyses between
             steps; its ``last_report`` describes the step's solve).
+        contact_pattern: The block pattern grown by contacts, kept between steps.
     """
 
     dt: float
@@ -53,6 +55,7 @@ class StepInputs:
     obstacle_velocities: torch.Tensor | None = None
     contact_gradients: bool = True
     linear_solver: LinearSolver = field(default_factory=LinearSolver)
+    contact_pattern: GrowingPattern | None = None
 
 
 def implicit_euler_step(
@@ -104,6 +107,8 @@ def implicit_euler_step(
     jx_v = block_matvec(jx, cols, model.block_row_scatter, v)
     pattern = model.pattern
     if inputs.contacts is not None and inputs.contacts.count:
+        if inputs.contact_pattern is None:
+            inputs.contact_pattern = GrowingPattern(model.pattern)
         force, jx_v, matrix, pattern = _add_contacts(model, x, v, mass, inputs, force, jx_v, matrix, h)
     rhs = h * (force + h * jx_v)
     dv = block_solve(matrix, rhs, pattern, inputs.linear_solver)
@@ -113,7 +118,12 @@ def implicit_euler_step(
 
 def _add_contacts(model: Model, x, v, mass, inputs: StepInputs, force, jx_v, matrix, h: float):
     """Add the contacts' repulsion and friction to the force, ``∂f/∂x v`` and the matrix (whose
-    pattern grows by the blocks between cloth vertices of cloth–cloth pairs)."""
+    pattern grows by the blocks between cloth vertices of cloth–cloth pairs).
+
+    A crumpled 64 × 64 cloth has ~100k close pairs whose 1.8M blocks between cloth vertices fall
+    onto ~92k distinct blocks: the pair blocks are summed into the pattern once per term
+    (``index_add`` with the term's factor), and ``∂f/∂x v`` is read off the summed blocks.
+    """
     contacts = inputs.contacts
     scene = model.scene
     positions = torch.cat([x, inputs.obstacle_positions])
@@ -128,13 +138,19 @@ def _add_contacts(model: Model, x, v, mass, inputs: StepInputs, force, jx_v, mat
     friction_f, friction_jv = friction_forces(
         velocities, verts, repulsion.weights, repulsion.normal, repulsion.magnitude, mu, inverse_mass, h
     )
-    force = force.index_add(0, verts[free], (repulsion.force + friction_f)[free])
+    cloth = free.nonzero(as_tuple=True)
+    force = force.index_add(0, verts[cloth], (repulsion.force + friction_f)[cloth])
+    # every slot (k, l) of every pair is summed; slots with an obstacle vertex (no block: the
+    # obstacles are not unknowns) go to a block that is dropped
     both = free[:, :, None] & free[:, None, :]
-    rows = verts[:, :, None].expand(-1, 4, 4)[both]
-    cols = verts[:, None, :].expand(-1, 4, 4)[both]
-    jx_blocks = repulsion.jacobian[both]
-    jx_v = jx_v.index_add(0, rows, torch.bmm(jx_blocks, v[cols].unsqueeze(-1)).squeeze(-1))
-    pattern, static_index, extra_index = model.extended_pattern(rows, cols)
-    grown = matrix.new_zeros(pattern.block_count, 3, 3).index_add(0, static_index, matrix)
-    grown = grown.index_add(0, extra_index, -(h * h) * jx_blocks - h * friction_jv[both])
+    keys = verts[:, :, None] * model.vertex_count + verts[:, None, :]
+    pattern, static_index, located = inputs.contact_pattern.locate(keys[both])
+    dropped = pattern.block_count
+    slot = torch.full(keys.shape, dropped, dtype=torch.int64, device=x.device).masked_scatter(both, located).reshape(-1)
+    blocks = matrix.new_zeros(dropped + 1, 3, 3)
+    contact_jx = blocks.index_add(0, slot, repulsion.jacobian.reshape(-1, 3, 3))[:dropped]
+    contact_jv = blocks.index_add(0, slot, friction_jv.reshape(-1, 3, 3))[:dropped]
+    jx_v = jx_v + block_matvec(contact_jx, pattern.cols.to(x.device), inputs.contact_pattern.row_scatter(x.device), v)
+    grown = (-(h * h)) * contact_jx - h * contact_jv
+    grown = grown.index_add(0, static_index, matrix)
     return force, jx_v, grown, pattern

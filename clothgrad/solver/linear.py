@@ -4,10 +4,10 @@ The matrix ``A = M − h ∂f/∂v − h² ∂f/∂x`` is given by its 3 × 3 bl
 the positive semidefinite element blocks it is symmetric positive definite, and it is factorized
 by CHOLMOD's supernodal Cholesky (SuiteSparse, through ``cvxopt.cholmod``); the same factor
 solves the adjoint system (``Aᵀ = A``). The symbolic analysis (fill-reducing ordering, supernodes)
-depends only on the pattern: it is done once per pattern and reused by every step, and a step
-with contacts, whose pattern grows by the blocks between the vertices of its cloth–cloth pairs,
-is factorized in the pattern of an earlier analysis when that pattern holds its blocks (the
-missing ones are zeros), so it is analysed again only when the contacts reach new blocks.
+depends only on the pattern: it is done once per pattern and reused by every step; the pattern
+of steps with contacts (grown by the blocks between the vertices of cloth–cloth pairs) is kept
+from step to step and grows only when contacts reach new blocks (``solver.patterns``), so it is
+analysed again only then.
 A matrix that is not symmetric (to rounding) or not positive definite is factorized by SciPy's
 SuperLU instead, and the step's ``SolveReport`` says so and why.
 
@@ -33,6 +33,7 @@ import torch
 
 from clothgrad.model import BlockPattern
 from clothgrad.solver.cholesky import CholeskyPattern, cholesky_solve
+from clothgrad.solver.patterns import block_keys
 
 SolveMethod = Literal["auto", "cholesky", "lu"]
 
@@ -47,9 +48,9 @@ _FILL_ESTIMATE = 8.0
 """Assumed ratio of nonzeros in the Cholesky factor to nonzeros in the lower triangle of A (about
 8.4 on the 64 × 64 sheet, 3.6 on the wind mesh), for sizing the pool without reading a factor."""
 
-_GROWTH_LIMIT = 1.25
-"""An analysis pattern grown by contacts is kept while it has at most this many times the blocks
-of the step's pattern; beyond that the step's own pattern is analysed (fill-in stays bounded)."""
+_ANALYSES_KEPT = 3
+"""Analyses kept per solver (most recently used): the static pattern, the contact pattern, and
+one more for a step that alternates between them."""
 
 
 @dataclass
@@ -110,7 +111,7 @@ class LinearSolver:
         if method not in ("auto", "cholesky", "lu"):
             raise ValueError(f"method must be 'auto', 'cholesky' or 'lu', got {method!r}")
         self.method = method
-        self._analysis: _Analysis | None = None
+        self._analyses: dict[int, _Analysis] = {}
         self.last_report: SolveReport | None = None
 
     def factorize(self, pattern: BlockPattern, blocks: np.ndarray) -> Factorization:
@@ -128,7 +129,8 @@ class LinearSolver:
         except ImportError:
             return _lu(pattern, blocks, "cvxopt is not installed")
         report = SolveReport(method="cholesky")
-        analysis, flat = self._analysis_for(pattern, blocks, report)
+        analysis = self._analysis_for(pattern, report)
+        flat = blocks.reshape(-1)
         lower, upper = flat[analysis.lower_order], flat[analysis.upper_order]
         scale = np.abs(flat).max(initial=0.0)
         if np.abs(lower - upper).max(initial=0.0) > _SYMMETRY_TOLERANCE * scale:
@@ -154,28 +156,22 @@ class LinearSolver:
         weakref.finalize(factorization, analysis.release, factor)
         return factorization
 
-    def _analysis_for(self, pattern: BlockPattern, blocks: np.ndarray, report: SolveReport) -> tuple["_Analysis", np.ndarray]:
-        """An analysis whose pattern holds ``pattern``'s blocks, and the blocks in its pattern
-        (flattened: 9 entries per block)."""
-        analysis = self._analysis
+    def _analysis_for(self, pattern: BlockPattern, report: SolveReport) -> "_Analysis":
+        """The analysis of ``pattern`` (the patterns of a simulator are few and long-lived: the
+        static one and the one grown by contacts, ``solver.patterns``)."""
+        key = id(pattern)
+        analysis = self._analyses.get(key)
         if analysis is not None and analysis.pattern is pattern:
-            return analysis, blocks.reshape(-1)
-        keys = _block_keys(pattern)
-        if analysis is not None and analysis.vertex_count == pattern.vertex_count:
-            position = analysis.positions(keys)
-            if position is not None:
-                return analysis, analysis.spread(blocks, position)
-            union = np.union1d(analysis.keys, keys)
-            if union.size <= _GROWTH_LIMIT * keys.size:
-                keys = union
+            self._analyses[key] = self._analyses.pop(key)  # most recently used last
+            return analysis
         clock = time.perf_counter()
-        analysis = _Analysis(keys, pattern)
-        self._analysis = analysis
+        analysis = _Analysis(pattern)
+        self._analyses[key] = analysis
+        while len(self._analyses) > _ANALYSES_KEPT:
+            self._analyses.pop(next(iter(self._analyses)))
         report.analysed = True
         report.analysis_seconds = time.perf_counter() - clock
-        if analysis.pattern is pattern:
-            return analysis, blocks.reshape(-1)
-        return analysis, analysis.spread(blocks, analysis.positions(_block_keys(pattern)))
+        return analysis
 
 
 class _Analysis:
@@ -188,16 +184,14 @@ class _Analysis:
     reusing one factor.
 
     Args:
-        keys: Sorted block keys ``row · V + col`` of the analysed pattern.
-        pattern: A pattern with exactly these blocks, when the caller has one (else ``None``).
+        pattern: The analysed pattern.
     """
 
-    def __init__(self, keys: np.ndarray, pattern: BlockPattern):
+    def __init__(self, pattern: BlockPattern):
         vertex_count = pattern.vertex_count
-        self.vertex_count = vertex_count
-        self.keys = keys
-        self.pattern = pattern if keys.size == pattern.block_count else None
-        rows, cols = keys // vertex_count, keys % vertex_count
+        self.pattern = pattern
+        keys = block_keys(pattern)
+        rows, cols = pattern.rows.numpy(), pattern.cols.numpy()
         # scalar entries (3 r + i, 3 c + j) of the lower triangle: all of a block below the
         # diagonal, i >= j of a diagonal block
         i, j = np.divmod(np.arange(9), 3)
@@ -217,23 +211,6 @@ class _Analysis:
         self.upper_order = (9 * mirror_block + 3 * j + i)[order]
         self._free: list = []
         self._pool_limit = max(1, int(_POOL_BYTES // (8.0 * _FILL_ESTIMATE * order.size)))
-        self._block_count = keys.size
-
-    def positions(self, keys: np.ndarray) -> np.ndarray | None:
-        """Index of each block key in the analysed pattern, or ``None`` if one is missing."""
-        position = np.searchsorted(self.keys, keys)
-        if np.any(position >= self.keys.size):
-            return None
-        if np.any(self.keys[position] != keys):
-            return None
-        return position
-
-    def spread(self, blocks: np.ndarray, position: np.ndarray) -> np.ndarray:
-        """``blocks`` [B, 3, 3] placed at ``position`` in the analysed pattern (zeros elsewhere),
-        flattened."""
-        spread = np.zeros((self._block_count, 3, 3))
-        spread[position] = blocks
-        return spread.reshape(-1)
 
     def lease(self, lower_values: np.ndarray):
         """Load the values of the lower triangle (in ``lower_order``) into the matrix and hand
@@ -245,11 +222,6 @@ class _Analysis:
         """Return a factor object that no factorization uses any more."""
         if len(self._free) < self._pool_limit:
             self._free.append(factor)
-
-
-def _block_keys(pattern: BlockPattern) -> np.ndarray:
-    """Sorted block keys ``row · V + col`` of a pattern, int64 [B]."""
-    return pattern.rows.numpy() * pattern.vertex_count + pattern.cols.numpy()
 
 
 def _lu(pattern: BlockPattern, blocks: np.ndarray, reason: str) -> Factorization:

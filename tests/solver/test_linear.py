@@ -11,6 +11,7 @@ import torch
 from clothgrad.model import BlockPattern
 from clothgrad.solver.blocks import Scatter, block_matvec
 from clothgrad.solver.linear import LinearSolver, block_solve
+from clothgrad.solver.patterns import GrowingPattern
 
 F64 = torch.float64
 
@@ -130,25 +131,41 @@ def test_fallback_to_lu_is_reported_and_exact(case):
     assert torch.autograd.gradcheck(lambda a, b: block_solve(a, b, pattern, solver), (a, b), eps=1e-6, atol=1e-8)
 
 
-def test_symbolic_analysis_is_reused_until_the_pattern_grows():
-    """One analysis per pattern: the same pattern, and a pattern inside the analysed one (a step
-    with fewer contact blocks), reuse it; a pattern with new blocks is analysed again."""
+def test_symbolic_analysis_is_reused_per_pattern():
+    """One symbolic analysis per pattern: solves on the same pattern reuse it."""
     solver = LinearSolver()
     rhs = torch.ones(8, 3, dtype=F64)
+    first, second = chain_pattern(8, extra=[(0, 4), (2, 7)]), chain_pattern(8, extra=[(1, 6)])
     analysed = []
-    for pattern in (
-        chain_pattern(8, extra=[(0, 4), (2, 7)]),
-        chain_pattern(8, extra=[(0, 4), (2, 7)]),
-        chain_pattern(8, extra=[(2, 7)]),
-        chain_pattern(8, extra=[(1, 6)]),
-    ):
+    for pattern in (first, first, second, first, second):
         blocks = random_spd_blocks(pattern)
         z = block_solve(blocks, rhs, pattern, solver)
         expected = torch.linalg.solve(dense(blocks, pattern), rhs.reshape(-1)).reshape(8, 3)
         torch.testing.assert_close(z, expected, rtol=1e-12, atol=1e-14)
         assert solver.last_report.method == "cholesky"
         analysed.append(solver.last_report.analysed)
-    assert analysed == [True, False, False, True]
+    assert analysed == [True, False, True, False, False]
+
+
+def test_contact_pattern_grows_only_for_new_blocks():
+    """The pattern with contacts is kept while a step's blocks fall inside it (same object, so
+    the same analysis), grows for new blocks, and starts again from the static pattern when it
+    would hold more than 1.5 times the blocks a step needs."""
+    static = chain_pattern(12)
+    patterns = GrowingPattern(static)
+    n = 12
+    pattern, static_index, index = patterns.locate(torch.tensor([0 * n + 5, 5 * n + 0, 0 * n + 5]))
+    keys = pattern.rows * n + pattern.cols
+    assert set(keys[index].tolist()) == {5, 60} and keys[static_index].tolist() == (static.rows * n + static.cols).tolist()
+    assert patterns.locate(torch.tensor([5 * n + 0]))[0] is pattern
+    grown = patterns.locate(torch.tensor([1 * n + 7, 7 * n + 1]))[0]
+    assert grown is not pattern and grown.block_count == static.block_count + 4
+    # 30 contact blocks, then a step with 10 others: keeping all would make 78 blocks for the
+    # 48 that step needs, so the pattern starts again from the static one
+    off_diagonal = [a * n + b for a in range(n) for b in range(n) if abs(a - b) > 1]
+    assert patterns.locate(torch.tensor(off_diagonal[:30]))[0].block_count == static.block_count + 2 + 30
+    restarted = patterns.locate(torch.tensor(off_diagonal[30:40]))[0]
+    assert restarted.block_count == static.block_count + 10
 
 
 def test_factorizations_are_released_after_backward():
