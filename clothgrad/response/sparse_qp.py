@@ -18,18 +18,21 @@ an n × n sparse symmetric positive definite matrix factorized by CHOLMOD (symbo
 problem). The small regularizations δ₁, δ₂ keep it well conditioned when dependent constraints are
 active and ``S Λ⁻¹ → 0`` (without them the plain normal equations stall at a relative KKT residual
 of ~2e-10 on the 64 × 64 pyramid's zones); iterative refinement against the unregularized Newton
-system recovers the exact step (the approach of Clarabel and OSQP). On the pyramid's zones it reaches
-a relative KKT residual of ~1e-12 in 21–26 iterations, where Clarabel's full KKT factorization takes
-9 s for the same zone (n = 3,090, m = 13,867). Multipliers of inactive constraints (slack above
-multiplier, in relative terms) are then set to exactly 0, and the result is accepted with the
-dense path's test (relative KKT residual ≤ 1e-10). Infeasible constraints make the multipliers
-grow without bound; ``λ / Σλ`` is then a Farkas certificate (``Gᵀ y ≈ 0``, ``hᵀ y > 0``), and the
-solve raises an infeasible ``QPError``.
+system recovers the exact step (the approach of Clarabel and OSQP). On the pyramid's zones it
+reaches a relative KKT residual of ~1e-14 in 21–30 iterations (1.0–1.6 s for n = 3,090,
+m = 13,867 on the loaded 2-core machine), where Clarabel's full KKT factorization takes 9 s for
+the same zone. The solution is accepted with the dense path's test (relative KKT residual
+≤ 1e-10) and its active set is read off (``_active_set``). Infeasible constraints make the
+multipliers grow without bound; ``λ / Σλ`` is then a Farkas certificate (``Gᵀ y ≈ 0``,
+``hᵀ y > 0``), and the solve raises an infeasible ``QPError``. Measured and not kept: starting
+from the previous impact-zone pass's solution (21 instead of 23 iterations) or from its active
+constraints with violated ones joining (3–4 runs, no faster in all).
 
 **Backward.** The kept (active) constraints couple only the coordinates they touch: the adjoint
 system of the QR method (comment above ``qp_backward_qr``) splits into independent blocks, one per
 connected component of the kept constraints, each solved by the dense QR method on its own small
-block (``qr_adjoint``; on the pyramid's largest zone 30 components, the largest 961 constraints).
+block (``qr_adjoint``; the 1,565 active constraints of the pyramid's first large zone form 513
+components).
 The KKT baseline solves the paper's eq. 13 as one sparse system (SuperLU), or, where that matrix is
 singular (dependent active constraints), per component by the dense baseline.
 """
@@ -75,8 +78,9 @@ _REFINED = 1e-14
 _STEP_TO_BOUNDARY = 0.995
 _ACTIVE_RATIO = 1e3
 """An active constraint's multiplier exceeds its slack this many times (both relative; see ``_active_set``)."""
-_DIVERGENCE = 1e12
-"""Multipliers this many times their start are taken as diverging (a test for infeasibility)."""
+_DIVERGENCE = 1e4
+"""Multipliers this many times their start may be diverging: from then on each iteration tests
+them as a certificate of infeasibility (cheap: one product with Gᵀ)."""
 
 
 def solve_sparse_zone_qp(x_tilde, w_diag, G, h, *, max_iterations: int = SPARSE_MAX_ITERATIONS) -> QPSolution:
@@ -180,10 +184,14 @@ def _interior_point(x_tilde, w, G: sp.csr_matrix, h, max_iterations: int) -> tup
     normal = _NormalMatrix(G, w + delta_z)
     mu_start = s @ lam / m
     residuals = []
+    previous_lam = lam
     for iteration in range(max_iterations + 1):
         dual = w * (z - x_tilde) + Gt @ lam
         primal = G @ z + h + s
-        residuals.append(_relative_residual(x_tilde, w, G, h, z, lam, abs_G, abs_Gt))
+        residuals.append(_relative_residual(x_tilde, w, h, z, lam, dual, primal - s, abs_G, abs_Gt))
+        if not np.isfinite(residuals[-1]):
+            _raise_if_infeasible(G, Gt, h, previous_lam, m, n, iteration)
+            raise QPError("numerical breakdown of the interior point", n=n, m=m, iterations=iteration, residual=np.inf)
         # done at the target, or once an acceptable residual stops falling (rounding)
         stalled = len(residuals) > _STALL and residuals[-1] > 0.5 * residuals[-1 - _STALL]
         if residuals[-1] <= _TARGET_RESIDUAL or (stalled and residuals[-1] <= _ACCEPTED_RESIDUAL):
@@ -192,6 +200,7 @@ def _interior_point(x_tilde, w, G: sp.csr_matrix, h, max_iterations: int) -> tup
             _raise_if_infeasible(G, Gt, h, lam, m, n, iteration)
         if iteration == max_iterations:
             break
+        previous_lam = lam.copy()
         mu = s @ lam / m
         slack_ratio = s / lam
         weights = 1.0 / (slack_ratio + delta_lam)
@@ -228,8 +237,9 @@ def _interior_point(x_tilde, w, G: sp.csr_matrix, h, max_iterations: int) -> tup
         lam += step * dl
         s += step * ds
     _raise_if_infeasible(G, Gt, h, lam, m, n, max_iterations)
-    residual = _relative_residual(x_tilde, w, G, h, z, lam, abs_G, abs_Gt)
-    raise QPError(f"iteration cap {max_iterations} reached", n=n, m=m, iterations=max_iterations, residual=residual)
+    raise QPError(
+        f"iteration cap {max_iterations} reached", n=n, m=m, iterations=max_iterations, residual=residuals[-1]
+    )
 
 
 def _step_to_boundary(value: np.ndarray, change: np.ndarray) -> float:
@@ -240,13 +250,13 @@ def _step_to_boundary(value: np.ndarray, change: np.ndarray) -> float:
     return min(1.0, float((-value[falling] / change[falling]).min()))
 
 
-def _relative_residual(x_tilde, w, G, h, z, lam, abs_G, abs_Gt) -> float:
-    """``kkt_residual(...).max`` with ``|G|`` precomputed (the interior point's stopping test)."""
+def _relative_residual(x_tilde, w, h, z, lam, dual, slack, abs_G, abs_Gt) -> float:
+    """``kkt_residual(...).max`` from the dual residual ``dual = W (z − x̃) + Gᵀ λ`` and
+    ``slack = G z + h`` (the interior point's stopping test; ``|G|`` precomputed)."""
     tiny = np.finfo(np.float64).tiny
-    stationarity = np.abs(w * (z - x_tilde) + G.T @ lam).max() / max(
+    stationarity = np.abs(dual).max() / max(
         np.abs(w * x_tilde).max(), np.abs(w * z).max(), (abs_Gt @ np.abs(lam)).max(), tiny
     )
-    slack = G @ z + h
     scale = max((abs_G @ np.abs(z) + np.abs(h)).max(), tiny)
     lam_scale = max(np.abs(lam).max(), tiny)
     return float(max(

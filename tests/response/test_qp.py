@@ -38,11 +38,15 @@ def forward_path(request):
     return request.param
 
 
-def impact_rows(rng: np.random.Generator, m: int, n: int) -> np.ndarray:
-    """Rows shaped like impacts: −[w_k n] over 4 distinct vertices, weights (1, −b1, −b2, −b3)."""
+def impact_rows(rng: np.random.Generator, m: int, n: int, window: int | None = None) -> np.ndarray:
+    """Rows shaped like impacts: −[w_k n] over 4 distinct vertices, weights (1, −b1, −b2, −b3);
+    with a ``window``, 4 of ``window`` consecutive vertices (local contacts, as on a cloth)."""
     G = np.zeros((m, n))
     for j in range(m):
-        vertices = rng.choice(n // 3, size=4, replace=False)
+        if window is None:
+            vertices = rng.choice(n // 3, size=4, replace=False)
+        else:
+            vertices = rng.integers(0, n // 3 - window + 1) + rng.choice(window, size=4, replace=False)
         normal = rng.normal(size=3)
         normal /= np.linalg.norm(normal)
         weights = np.concatenate([[1.0], -rng.dirichlet(np.ones(3))])
@@ -72,12 +76,13 @@ class Problem:
 
 
 def known_problem(
-    seed: int, n: int, m: int, *, active: int, degenerate: int = 0, impacts: bool = True
+    seed: int, n: int, m: int, *, active: int, degenerate: int = 0, impacts: bool = True, window: int | None = None
 ) -> Problem:
-    """A QP built backwards from chosen z*, λ* and slacks, so its solution is known exactly."""
+    """A QP built backwards from chosen z*, λ* and slacks, so its solution is known exactly
+    (``window``: local impact rows, see ``impact_rows``)."""
     rng = np.random.default_rng(seed)
     w = rng.uniform(0.5, 2.0, n)
-    G = impact_rows(rng, m, n) if impacts and n >= 12 else rng.normal(size=(m, n))
+    G = impact_rows(rng, m, n, window) if impacts and n >= 12 else rng.normal(size=(m, n))
     z = rng.normal(size=n)
     order = rng.permutation(m)
     lam = np.zeros(m)
