@@ -9,6 +9,7 @@ import warnings
 from typing import Callable, Literal, Union
 
 import torch
+from torch.autograd.function import once_differentiable
 from torch.utils.checkpoint import checkpoint
 
 from clothgrad.collision.detect import ImpactDetector
@@ -237,8 +238,10 @@ class Simulator:
         """
         if not isinstance(num_steps, int) or num_steps < 0:
             raise ValueError(f"num_steps must be a non-negative int, got {num_steps!r}")
-        if checkpoint_every is not None and (not isinstance(checkpoint_every, int) or checkpoint_every < 1):
-            raise ValueError(f"checkpoint_every must be a positive int, got {checkpoint_every!r}")
+        if checkpoint_every is not None and (
+            isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int) or checkpoint_every < 1
+        ):
+            raise ValueError(f"checkpoint_every must be a positive int (steps per segment) or None, got {checkpoint_every!r}")
         params = self._checked_params(params)
         state = self.initial_state() if state is None else state
         self._check_state(state)
@@ -266,10 +269,16 @@ class Simulator:
                 self, done, count, forces, handle_targets, obstacle_vertices, state.step,
                 recomputed=checkpoint_every is not None,
             )
+            inputs = run.inputs(state.x, state.v, params)
             if checkpoint_every is None:
-                xs, v = run(state.x, state.v, *params.tensors())
+                xs, v = run(*inputs)
+            elif run.explicit:
+                xs, v = _CheckpointedSegment.apply(run, *inputs)
             else:
-                xs, v = checkpoint(run, state.x, state.v, *params.tensors(), use_reentrant=False)
+                # a callable schedule may use tensors that are no input (a policy's weights):
+                # torch's non-reentrant checkpointing finds them, at the price of keeping the
+                # segment's graph nodes (not their saved tensors) until backward
+                xs, v = checkpoint(run, *inputs, use_reentrant=False)
             positions.extend(xs.unbind(0))
             state = State(x=xs[-1], v=v, step=state.step + count)
             done += count
@@ -461,36 +470,89 @@ _NO_COLLISIONS = {"impacts": 0, "zones": 0, "zone_iterations": 0, "qp_sizes": []
 class _Segment:
     """A run of consecutive steps as a function of tensors (what checkpointing recomputes).
 
-    ``offset`` indexes the rollout's schedules (forces, targets); ``start`` is the absolute step
-    count of the segment's first state; ``recomputed``: checkpointing runs it again in backward.
+    ``offset`` indexes the rollout's schedules (forces, targets, obstacles); ``start`` is the
+    absolute step count of the segment's first state; ``recomputed``: checkpointing runs it again
+    in backward. Tensor schedules enter as this segment's slices, explicit inputs
+    (``inputs``), so that checkpointing differentiates them; callables are called.
     """
 
     def __init__(
         self, sim: Simulator, offset: int, count: int, forces: ForceSchedule, targets: TargetSchedule,
         obstacles: ObstacleSchedule, start: int, *, recomputed: bool,
     ):
-        self.sim, self.offset, self.count = sim, offset, count
-        self.forces, self.targets, self.obstacles, self.start = forces, targets, obstacles, start
+        self.sim, self.offset, self.count, self.start = sim, offset, count, start
+        self.schedules = (forces, targets, obstacles)
         self.recomputed = recomputed
+        # obstacles: positions at the segment's steps and at its end
+        self._slices = tuple(
+            schedule[offset : offset + count + extra]
+            for schedule, extra in zip(self.schedules, (0, 0, 1))
+            if isinstance(schedule, torch.Tensor)
+        )
 
-    def __call__(self, x: torch.Tensor, v: torch.Tensor, *param_tensors: torch.Tensor):
-        params = Params.from_tensors(param_tensors)
+    @property
+    def explicit(self) -> bool:
+        """Whether every tensor the segment depends on is one of its ``inputs`` (no callable)."""
+        return not any(callable(schedule) for schedule in self.schedules)
+
+    def inputs(self, x: torch.Tensor, v: torch.Tensor, params: Params) -> tuple[torch.Tensor, ...]:
+        """The segment's tensor inputs: start state, parameters, slices of tensor schedules."""
+        return (x, v, *params.tensors(), *self._slices)
+
+    def __call__(self, x: torch.Tensor, v: torch.Tensor, *tensors: torch.Tensor):
+        count = len(dataclasses.fields(Params))
+        params = Params.from_tensors(tensors[:count])
+        slices = iter(tensors[count:])
+        forces, targets, obstacles = (next(slices) if isinstance(s, torch.Tensor) else s for s in self.schedules)
         state = State(x=x, v=v, step=self.start)
         xs = []
         for k in range(self.offset, self.offset + self.count):
-            if callable(self.forces):
-                f = self.forces(k, state)
+            local = k - self.offset
+            if callable(forces):
+                f = forces(k, state)
             else:
-                f = None if self.forces is None else self.forces[k]
-            if callable(self.targets):
-                t = self.targets(k)
+                f = None if forces is None else forces[local]
+            if callable(targets):
+                t = targets(k)
             else:
-                t = None if self.targets is None else self.targets[k]
-            if callable(self.obstacles):
-                o = torch.stack([self.obstacles(k), self.obstacles(k + 1)])
+                t = None if targets is None else targets[local]
+            if callable(obstacles):
+                o = torch.stack([obstacles(k), obstacles(k + 1)])
                 self.sim._check_obstacles(o, 1)
             else:
-                o = None if self.obstacles is None else self.obstacles[k : k + 2]
+                o = None if obstacles is None else obstacles[local : local + 2]
             state = self.sim._step(state, params, f, t, o, recomputed=self.recomputed)
             xs.append(state.x)
         return torch.stack(xs), state.v
+
+
+class _CheckpointedSegment(torch.autograd.Function):
+    """A segment run without recording; its backward runs it again with recording and
+    differentiates that (checkpointing that keeps nothing but the segment's inputs).
+
+    ``_CheckpointedSegment.apply(segment, *segment.inputs(...))`` for an ``explicit`` segment.
+    """
+
+    @staticmethod
+    def forward(ctx, segment, *inputs):  # type: ignore[override]
+        ctx.segment = segment
+        ctx.save_for_backward(*inputs)
+        return segment(*inputs)
+
+    # The segment is a function y = S(u) of its inputs u; backward recomputes it with recording
+    # (the same forward: steps with contacts use patterns of their own, see Simulator._step)
+    # and returns ∂L/∂u = (∂S/∂u)ᵀ ∂L/∂y by reverse-mode through the recorded steps.
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_xs, grad_v):  # type: ignore[override]
+        inputs = [t.detach().requires_grad_(t.requires_grad) for t in ctx.saved_tensors]
+        with torch.enable_grad():
+            xs, v = ctx.segment(*inputs)
+        wanted = [i for i, t in enumerate(inputs) if t.requires_grad]
+        grads = [None] * len(inputs)
+        if wanted and (xs.requires_grad or v.requires_grad):
+            outputs, seeds = zip(*[(y, g) for y, g in ((xs, grad_xs), (v, grad_v)) if y.requires_grad])
+            found = torch.autograd.grad(outputs, [inputs[i] for i in wanted], seeds, allow_unused=True)
+            for i, grad in zip(wanted, found):
+                grads[i] = grad
+        return (None, *grads)

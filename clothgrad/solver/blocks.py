@@ -58,9 +58,11 @@ class Scatter:
 
 
 class _ScatterSum(torch.autograd.Function):
+    # Only the index is kept for backward, as a saved tensor: a per-step Scatter (of a contact
+    # pattern) on ctx would live as long as the graph, even under checkpointing.
     @staticmethod
     def forward(ctx, values, scatter):  # type: ignore[override]
-        ctx.scatter = scatter
+        ctx.save_for_backward(scatter.index)
         if scatter._host_matrix is not None and values.device.type == "cpu":
             summed = scatter._host_matrix @ values.detach().numpy()
             return torch.from_numpy(np.ascontiguousarray(summed, dtype=summed.dtype)).to(values.dtype)
@@ -69,7 +71,8 @@ class _ScatterSum(torch.autograd.Function):
     # y_m = Σ_{n: index[n] = m} x_n, so ∂L/∂x_n = ∂L/∂y_{index[n]}: a gather.
     @staticmethod
     def backward(ctx, grad):  # type: ignore[override]
-        return grad[ctx.scatter.index], None
+        (index,) = ctx.saved_tensors
+        return grad[index], None
 
 
 def block_matvec(blocks: torch.Tensor, cols: torch.Tensor, row_scatter: Scatter, x: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,112 @@
+"""Segment checkpointing: memory that grows with T / K + K, not T; gradients; bad arguments."""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+
+import pytest
+import torch
+
+import clothgrad as cg
+import clothgrad.simulator as simulator_module
+
+from conftest import hanging_sheet
+
+
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in (
+        "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost",
+    )]
+
+
+def _heap_counter():
+    """Bytes the C heap has handed out and not got back (glibc ``mallinfo2``: small blocks plus
+    mmapped ones). Torch's CPU tensors, NumPy arrays and the sparse factorizations all live
+    there; unlike the resident set size it does not count memory freed but kept by the process."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c"))
+        mallinfo2 = libc.mallinfo2
+    except (OSError, AttributeError, TypeError):
+        return None
+    mallinfo2.restype = _MallInfo2
+
+    def in_use() -> int:
+        info = mallinfo2()
+        return info.uordblks + info.hblkhd
+
+    return in_use
+
+
+heap_in_use = _heap_counter()
+
+
+def peak_heap_of_rollout(sim: cg.Simulator, steps: int, checkpoint_every: int | None, monkeypatch) -> int:
+    """Largest heap growth [bytes] over a rollout and its backward, sampled after every step
+    (recomputed ones included) and after backward."""
+    gc.collect()
+    base = heap_in_use()
+    peak = [0]
+    step = simulator_module.Simulator._step
+
+    def sampled(self, *args, **kwargs):
+        result = step(self, *args, **kwargs)
+        peak[0] = max(peak[0], heap_in_use() - base)
+        return result
+
+    monkeypatch.setattr(simulator_module.Simulator, "_step", sampled)
+    params = sim.params
+    params.density.requires_grad_(True)
+    xs = sim.rollout(steps, params=params, checkpoint_every=checkpoint_every)
+    peak[0] = max(peak[0], heap_in_use() - base)
+    xs[-1].square().sum().backward()
+    peak[0] = max(peak[0], heap_in_use() - base)
+    monkeypatch.undo()
+    assert params.density.grad is not None and bool(torch.isfinite(params.density.grad))
+    return peak[0]
+
+
+@pytest.mark.skipif(heap_in_use is None, reason="needs glibc's mallinfo2 to count heap bytes")
+def test_checkpointed_memory_grows_with_the_segments_not_the_steps(monkeypatch):
+    """``checkpoint_every=K`` keeps T / K states and one segment's graph: a 400-step rollout
+    checkpointed every 10 steps peaks below a 100-step rollout without checkpointing (which
+    keeps every step's graph), and further steps at the same K add little."""
+    sim = cg.Simulator(hanging_sheet(3))
+    # kernels loaded, solver analysed, its factor pool filled: not part of the measurement
+    peak_heap_of_rollout(sim, 20, None, monkeypatch)
+    peak_heap_of_rollout(sim, 20, 10, monkeypatch)
+    plain_100 = peak_heap_of_rollout(sim, 100, None, monkeypatch)
+    checkpointed_100 = peak_heap_of_rollout(sim, 100, 10, monkeypatch)
+    checkpointed_400 = peak_heap_of_rollout(sim, 400, 10, monkeypatch)
+    assert checkpointed_400 < 0.5 * plain_100, (checkpointed_400, plain_100)
+    # what each further step keeps (its statistics, every 10th state) is a tenth of what a
+    # recorded step keeps, or less
+    assert (checkpointed_400 - checkpointed_100) / 300 < 0.1 * plain_100 / 100, (checkpointed_400, checkpointed_100, plain_100)
+
+
+def test_checkpointing_a_callable_schedule_gives_the_same_gradient():
+    """A callable force schedule (a controller whose weights are no input of the rollout) is
+    checkpointed by torch's non-reentrant checkpointing: the gradients to its weights and to
+    the initial velocity are those of the plain rollout."""
+    sim = cg.Simulator(hanging_sheet(3))
+    gain = torch.tensor([0.02, -0.01, 0.03], dtype=torch.float64, requires_grad=True)
+    grads = []
+    for every in (None, 2):
+        v0 = sim.initial_state().v.clone().requires_grad_(True)
+        xs = sim.rollout(
+            6, state=cg.State(x=sim.initial_state().x, v=v0), forces=lambda k, state: gain * state.v,
+            checkpoint_every=every,
+        )
+        grads.append(torch.autograd.grad(xs[-1].square().sum(), (gain, v0)))
+    for a, b in zip(*grads):
+        assert float(a.abs().max()) > 0
+        torch.testing.assert_close(b, a, rtol=1e-12, atol=1e-14 * float(a.abs().max()))
+
+
+@pytest.mark.parametrize("every", [True, 0, -2, 2.0])
+def test_checkpoint_every_must_be_a_positive_int(every):
+    """``checkpoint_every=True`` (and other non-counts) is refused, naming the argument."""
+    sim = cg.Simulator(hanging_sheet(2))
+    with pytest.raises(ValueError, match="checkpoint_every must be a positive int"):
+        sim.rollout(3, checkpoint_every=every)
