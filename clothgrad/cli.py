@@ -60,6 +60,7 @@ def _build_parser() -> argparse.ArgumentParser:
     experiment = commands.add_parser("experiment", help="run one of the paper's experiments")
     experiments = experiment.add_subparsers(dest="experiment", required=True, metavar="EXPERIMENT")
     _add_experiment_ablation(experiments)
+    _add_experiment_control(experiments)
     bench = commands.add_parser("bench", help="run a benchmark")
     benchmarks = bench.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
     _add_bench_physics(benchmarks)
@@ -227,6 +228,51 @@ def _run_experiment_ablation(args: argparse.Namespace) -> int:
     )
     print(format_table(result))
     print(f"wrote {args.json} and {plot}")
+    return 0
+
+
+# ------------------------------------------------------------------------ experiment control
+def _add_experiment_control(experiments: argparse._SubParsersAction) -> None:
+    parser = experiments.add_parser(
+        "control",
+        help="motion control, paper Table 3 (drop the cloth into the basket)",
+        description="Basket scene: corner forces by gradient descent through the simulator (ours), an FC "
+        "policy trained through it (ours_fc), the point-mass baseline and PPO (stable-baselines3); print "
+        "the table beside the paper's, write JSON, a plot of error against samples and an MP4 of the best rollout.",
+    )
+    parser.add_argument(
+        "--methods", nargs="+", choices=["ours", "ours_fc", "point_mass", "ppo"], default=None,
+        help="methods to run (default: all four)",
+    )
+    parser.add_argument(
+        "--budget", type=_positive_int, default=None,
+        help="samples for every selected method: rollouts for ours / ours_fc, environment steps for ppo "
+        "(default: 50 / 100 / 10000; --quick: 3 / 2 / 40)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the FC policy and PPO (default: 0)")
+    parser.add_argument("--quick", action="store_true", help="a seconds-long run: 0.6 s horizon, tiny budgets")
+    parser.add_argument("--json", type=Path, default=Path("results/control.json"), help="result file")
+    parser.add_argument("--plots", type=Path, default=None, help="folder of control.png (default: the JSON's)")
+    parser.add_argument("--video", type=Path, default=None, help="folder of the MP4 (default: the JSON's)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.set_defaults(run=_run_experiment_control)
+
+
+def _run_experiment_control(args: argparse.Namespace) -> int:
+    from clothgrad.experiments.control import METHODS, QUICK_BUDGETS, QUICK_SETTINGS, TaskSettings, format_table, run_control
+
+    methods = tuple(args.methods or METHODS)
+    budgets = dict(QUICK_BUDGETS) if args.quick else {}
+    if args.budget is not None:
+        budgets.update({method: args.budget for method in methods})
+    plot = (args.plots or args.json.parent) / "control.png"
+    result = run_control(
+        methods, settings=QUICK_SETTINGS if args.quick else TaskSettings(), budgets=budgets, seed=args.seed,
+        json_path=args.json, plot_path=plot, video_dir=args.video or args.json.parent,
+        command=args.command_line, progress=not args.no_progress,
+    )
+    print(format_table(result))
+    print(f"wrote {args.json}, {plot}" + (f" and {result['video']}" if "video" in result else ""))
     return 0
 
 

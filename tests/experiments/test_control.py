@@ -1,0 +1,146 @@
+"""Tests of the motion-control experiment (paper §4.3): the task, its gradients, the methods."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from clothgrad.experiments.control import BasketTask, TaskSettings
+from clothgrad.experiments.control.fc_policy import FCPolicy, train_fc_policy
+from clothgrad.experiments.control.open_loop import optimize_controls
+from clothgrad.experiments.control.point_mass import point_mass_forces
+from clothgrad.experiments.control.task import CORNER_NODES
+
+# 9 steps of 0.01 s: the cloth, 1.7 cm above the table, lands on it (impacts in steps 1-4, then
+# repulsion and friction)
+TABLE_CONTACT = TaskSettings(horizon_steps=9, control_steps=9, interval_steps=3, policy_interval_steps=3,
+                             checkpoint_every=None)
+
+
+@pytest.fixture(scope="module")
+def contact_task() -> BasketTask:
+    return BasketTask(TABLE_CONTACT)
+
+
+def test_final_loss_gradient_matches_central_differences_through_table_contact(contact_task: BasketTask):
+    """d(final loss)/d(36 corner controls) equals central differences (float64) while the cloth
+    lands on the table (impact zones, then repulsion and friction), to 1e-5 of the largest entry
+    (the difference quotient's own error at h = 1e-6 N is ~3e-7)."""
+    task = contact_task
+    generator = torch.Generator().manual_seed(3)
+    # sideways and downward pushes: the cloth slides on the table
+    start = 0.05 * torch.randn(3, 4, 3, generator=generator, dtype=torch.float64)
+    start[..., 2] -= 0.05
+    controls = start.clone().requires_grad_(True)
+    positions = task.rollout_open_loop(controls)
+    stats = task.sim.stats()
+    assert sum(stats["impacts"]) > 0 and stats["proximity_pairs"][-1] > 0, "the rollout must touch the table"
+    task.loss(positions).backward()
+    analytic = controls.grad.reshape(-1)
+
+    step = 1e-6  # N
+    numeric = torch.empty(36, dtype=torch.float64)
+    with torch.no_grad():
+        for i in range(36):
+            delta = torch.zeros(36, dtype=torch.float64)
+            delta[i] = step
+            plus = task.loss(task.rollout_open_loop(start + delta.reshape(3, 4, 3)))
+            minus = task.loss(task.rollout_open_loop(start - delta.reshape(3, 4, 3)))
+            numeric[i] = (plus - minus) / (2 * step)
+    assert analytic.shape == (36,)
+    assert float(numeric.abs().max()) > 0
+    assert torch.allclose(analytic, numeric, rtol=0, atol=1e-5 * float(numeric.abs().max()))
+
+
+def test_schedule_holds_each_control_for_its_interval_on_the_corners_only(contact_task: BasketTask):
+    """Control k acts on the four corners during steps k·interval … (k+1)·interval − 1."""
+    controls = torch.arange(36, dtype=torch.float64).reshape(3, 4, 3)
+    forces = contact_task.schedule(controls)
+    assert forces.shape == (9, 81, 3)
+    assert torch.equal(forces[3:6, list(CORNER_NODES)], controls[1].expand(3, 4, 3))
+    assert forces[:, 4:].abs().max() == 0
+
+
+def test_bad_controls_and_settings_are_rejected(contact_task: BasketTask):
+    """Wrong control shapes and inconsistent schedules raise ValueError naming the problem."""
+    with pytest.raises(ValueError, match="controls must have shape"):
+        contact_task.schedule(torch.zeros(2, 4, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="multiple of interval_steps"):
+        TaskSettings(control_steps=300, interval_steps=70)
+    with pytest.raises(ValueError, match="exceeds horizon_steps"):
+        TaskSettings(horizon_steps=100, control_steps=300)
+    with pytest.raises(ValueError, match="checkpoint_every"):
+        TaskSettings(checkpoint_every=15)
+
+
+def test_point_mass_forces_bring_a_point_mass_to_rest_at_the_target():
+    """Integrated on a point mass, the baseline's piecewise-constant forces end at the target at
+    rest (to the O(h²) error of holding the force over 0.1 s)."""
+    task = BasketTask(TaskSettings())
+    forces = point_mass_forces(task)  # [30, 4, 3]
+    h = task.settings.policy_interval_steps * task.sim.dt
+    position = task.centre_of_mass(task.sim.initial_state().x)
+    velocity = torch.zeros(3, dtype=torch.float64)
+    for corner_forces in forces:
+        acceleration = corner_forces.sum(0) / task.total_mass + task.gravity
+        position = position + velocity * h + 0.5 * acceleration * h**2
+        velocity = velocity + acceleration * h
+    assert float(velocity.norm()) < 1e-9
+    assert float((position - task.target).norm()) < 5e-3
+
+
+def test_open_loop_loss_decreases():
+    """A few Adam steps on the 36 controls lower the final loss of a short rollout."""
+    task = BasketTask(TaskSettings(horizon_steps=30, control_steps=30, interval_steps=10, checkpoint_every=10))
+    start = torch.zeros(3, 4, 3, dtype=torch.float64)
+    start[..., 2] = task.total_mass * 9.8 / 4  # floating: no contact
+    result = optimize_controls(task, budget=4, learning_rate=0.05, success_error=0.0, initial_controls=start, progress=False)
+    losses = result.details["losses"]
+    assert len(losses) == 4 and result.samples >= 1
+    assert losses[-1] < losses[0]
+    assert result.error == min(e for _, e in result.curve)
+
+
+def test_fc_policy_parameters_receive_finite_nonzero_gradients(contact_task: BasketTask):
+    """Backpropagating the final loss through a rollout with the FC policy in the loop gives every
+    parameter tensor a finite, non-zero gradient."""
+    torch.manual_seed(0)
+    policy = FCPolicy(contact_task.sim.num_vertices, contact_task.target).double()
+    assert [tuple(p.shape) for p in policy.parameters()] == [(200, 486), (200,), (12, 200), (12,)]
+    positions = contact_task.rollout_closed_loop(lambda step, state: policy(state.x, state.v))
+    contact_task.loss(positions).backward()
+    for name, parameter in policy.named_parameters():
+        assert parameter.grad is not None, name
+        assert bool(torch.isfinite(parameter.grad).all()), name
+        assert float(parameter.grad.abs().max()) > 0, name
+
+
+def test_fc_training_reports_samples_and_curve(contact_task: BasketTask):
+    """``train_fc_policy`` counts one sample per rollout and reports the best one."""
+    result = train_fc_policy(contact_task, budget=2, success_error=0.0, progress=False)
+    assert [s for s, _ in result.curve] == [1, 2]
+    assert result.simulated_steps == 2 * 9 and result.env_steps == 2 * 3
+    assert result.positions.shape == (10, 81, 3)
+
+
+def test_cli_quick_run_writes_the_documented_json(tmp_path: Path):
+    """``experiment control --quick`` prints Table 3 and writes JSON with every method's fields,
+    the paper's numbers, the plot and the video."""
+    from clothgrad.cli import main
+
+    path = tmp_path / "control.json"
+    assert main(["experiment", "control", "--quick", "--no-progress", "--json", str(path)]) == 0
+    result = json.loads(path.read_text())
+    assert {"results", "paper", "command", "versions", "machine"} <= result.keys()
+    assert set(result["results"]) == {"ours", "ours_fc", "point_mass", "ppo"}
+    for method, entry in result["results"].items():
+        assert {"error", "samples", "env_steps", "simulated_steps", "wall_s", "curve"} <= entry.keys(), method
+        assert entry["error"] > 0
+    assert result["paper"]["ours"] == {"error": 0.17, "samples": 53}
+    assert result["results"]["ppo"]["env_steps"] >= 40
+    assert {"gymnasium", "stable_baselines3"} <= result["versions"].keys()
+    assert (tmp_path / "control.png").stat().st_size > 0
+    assert Path(result["video"]).stat().st_size > 0
