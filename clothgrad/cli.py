@@ -247,7 +247,7 @@ def _add_experiment_control(experiments: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--budget", type=_positive_int, default=None,
         help="samples for every selected method: rollouts for ours / ours_fc, environment steps for ppo "
-        "(default: 50 / 100 / 10000; --quick: 3 / 2 / 40)",
+        "(default: 50 / 100 / 10000; --quick: 2 / 2 / 20)",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the FC policy and PPO (default: 0)")
     parser.add_argument("--quick", action="store_true", help="a seconds-long run: 0.6 s horizon, tiny budgets")

@@ -140,7 +140,7 @@ def test_cli_quick_run_writes_the_documented_json(tmp_path: Path):
         assert {"error", "samples", "env_steps", "simulated_steps", "wall_s", "curve"} <= entry.keys(), method
         assert entry["error"] > 0
     assert result["paper"]["ours"] == {"error": 0.17, "samples": 53}
-    assert result["results"]["ppo"]["env_steps"] >= 40
+    assert result["results"]["ppo"]["env_steps"] >= 20
     assert {"gymnasium", "stable_baselines3"} <= result["versions"].keys()
     assert (tmp_path / "control.png").stat().st_size > 0
     assert Path(result["video"]).stat().st_size > 0

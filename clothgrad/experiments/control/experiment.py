@@ -41,7 +41,7 @@ QUICK_SETTINGS = TaskSettings(
 )
 """The ``--quick`` schedule: 0.6 s, forces during 0.3 s (a seconds-long smoke run)."""
 
-QUICK_BUDGETS = {"ours": 3, "ours_fc": 2, "ppo": 40}
+QUICK_BUDGETS = {"ours": 2, "ours_fc": 2, "ppo": 20}
 
 _COLUMNS = (
     ("method", "method", "{}"),
