@@ -93,15 +93,32 @@ def test_point_mass_forces_bring_a_point_mass_to_rest_at_the_target():
 
 
 def test_open_loop_loss_decreases():
-    """A few Adam steps on the 36 controls lower the final loss of a short rollout."""
+    """A few gradient steps on the 36 controls lower the final loss of a short rollout (from the
+    gravity-compensating start, floating free of the table)."""
     task = BasketTask(TaskSettings(horizon_steps=30, control_steps=30, interval_steps=10, checkpoint_every=10))
-    start = torch.zeros(3, 4, 3, dtype=torch.float64)
-    start[..., 2] = task.total_mass * 9.8 / 4  # floating: no contact
-    result = optimize_controls(task, budget=4, learning_rate=0.05, success_error=0.0, initial_controls=start, progress=False)
+    result = optimize_controls(task, budget=3, success_error=0.0, progress=False)
     losses = result.details["losses"]
-    assert len(losses) == 4 and result.samples >= 1
-    assert losses[-1] < losses[0]
+    assert len(losses) == 3 and len(result.details["gradient_norms"]) == 3
+    assert losses[2] < losses[1] < losses[0]
     assert result.error == min(e for _, e in result.curve)
+
+
+def test_free_flight_step_is_the_gauss_newton_step():
+    """In contact-free flight (collisions off, no table) one gradient step with the physics step
+    size puts the final centre of mass on the target: the loss drops by > 1e6×."""
+    import dataclasses
+
+    from clothgrad.experiments.control.open_loop import free_flight_step, hover_controls
+
+    task = BasketTask(TaskSettings(horizon_steps=30, control_steps=30, interval_steps=10, checkpoint_every=None))
+    scene = task.sim.scene
+    task.sim = type(task.sim)(dataclasses.replace(scene, obstacles=(), disable=scene.disable | {"proximity", "collision"}))
+    controls = (hover_controls(task) + 0.3).requires_grad_(True)
+    loss = task.loss(task.rollout_open_loop(controls))
+    (gradient,) = torch.autograd.grad(loss, controls)
+    with torch.no_grad():
+        after = task.loss(task.rollout_open_loop(controls - free_flight_step(task) * gradient))
+    assert float(after) < 1e-6 * float(loss.detach())
 
 
 def test_fc_policy_parameters_receive_finite_nonzero_gradients(contact_task: BasketTask):
