@@ -253,7 +253,7 @@ def _add_experiment_control(experiments: argparse._SubParsersAction) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the FC policy and PPO (default: 0)")
     parser.add_argument("--quick", action="store_true", help="a seconds-long run: 0.6 s horizon, tiny budgets")
     parser.add_argument("--json", type=Path, default=Path("results/control.json"), help="result file")
-    parser.add_argument("--plots", type=Path, default=None, help="folder of control.png (default: the JSON's)")
+    parser.add_argument("--plots", type=Path, default=None, help="folder of the plot, named as the JSON with .png (default: the JSON's)")
     parser.add_argument("--video", type=Path, default=None, help="folder of the MP4 (default: the JSON's)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.set_defaults(run=_run_experiment_control)
@@ -266,7 +266,7 @@ def _run_experiment_control(args: argparse.Namespace) -> int:
     budgets = dict(QUICK_BUDGETS) if args.quick else {}
     if args.budget is not None:
         budgets.update({method: args.budget for method in methods})
-    plot = (args.plots or args.json.parent) / "control.png"
+    plot = (args.plots or args.json.parent) / args.json.with_suffix(".png").name
     result = run_control(
         methods, settings=QUICK_SETTINGS if args.quick else TaskSettings(), budgets=budgets, seed=args.seed,
         json_path=args.json, plot_path=plot, video_dir=args.video or args.json.parent,
