@@ -83,15 +83,15 @@ class HandleGroup:
     spec: HandleSpec
 
     def weight(self, time: float) -> float:
-        """Stiffness multiplier in [0, 1] at ``time`` [s] (fades out after ``end_time``)."""
+        """Stiffness multiplier in [0, 1] at ``time`` [s], ARCSim's handle strength: 1 from
+        ``start_time`` to ``end_time``, then ``(1 − (t − end) / (fade + 1e-6))⁴`` until
+        ``end_time + fade_time``, 0 outside."""
         s = self.spec
-        if time < s.start_time:
+        if time < s.start_time or time > s.end_time + s.fade_time:
             return 0.0
         if time <= s.end_time:
             return 1.0
-        if s.fade_time > 0 and time < s.end_time + s.fade_time:
-            return 1.0 - (time - s.end_time) / s.fade_time
-        return 0.0
+        return (1.0 - (time - s.end_time) / (s.fade_time + 1e-6)) ** 4
 
 
 class Model:

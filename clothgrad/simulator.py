@@ -316,7 +316,8 @@ class Simulator:
             dt=self.dt,
             forces=forces,
             handle_targets=handle_targets,
-            handle_weights=self.model.handle_weights(n * self.dt),
+            # the original evaluates handles at the end of the step, as their targets
+            handle_weights=self.model.handle_weights((n + 1) * self.dt),
             contacts=contacts,
             obstacle_positions=obstacle_start,
             obstacle_velocities=obstacle_velocity,
@@ -340,7 +341,7 @@ class Simulator:
         record = {"physics_seconds": time.perf_counter() - clock}
         self._check_blow_up(n, x, v)
         # the original refreshes its cached geometry after the solve, and again after a
-        # collision response that moved something
+        # collision response that found impacts
         geometry_next = start
         if self._detector is not None:
             x, v, moved = self._respond(state, start, x, v, params, obstacle_start, obstacle_end, record)

@@ -21,7 +21,7 @@ class State:
         geometry_x: Positions [m], [V, 3], at which the ``diffsim`` dialect's cached
             world-space data (face and vertex normals, dihedral angles of the bending lookup)
             were last computed; the original refreshes them after each implicit solve (from the
-            step's start positions) and after a collision response that moved something.
+            step's start positions) and after a collision response that found impacts.
             ``None`` means ``x`` (a fresh state). Other dialects ignore it.
     """
 

@@ -4,7 +4,9 @@ For a pair with weights ``w``, normal ``n`` and repulsion force magnitude ``f_n`
 tangential velocity is ``v_t = (I − n nᵀ) Σ_k w_k v_k``. Friction acts like a viscous drag
 ``f_k = −c w_k v_t`` with ``c = min(μ f_n / |v_t|, 1 / (h Σ_k w_k² / m_k))``: Coulomb's bound
 ``|f| ≤ μ f_n`` where the pair slides fast, and, where that would reverse the sliding within one
-step, the drag that just stops it (obstacle vertices have infinite mass). The velocity block is
+step, the drag that just stops it (obstacle vertices have infinite mass). A pair at rest
+(``v_t = 0``) gets that stopping drag, the limit of ``c`` as ``|v_t| → 0``, as in ARCSim: no
+force now, but the step cannot set it sliding freely. The velocity block is
 ``∂f_k/∂v_l = −c w_k w_l (I − n nᵀ)`` (with ``c`` held fixed).
 """
 
@@ -45,8 +47,8 @@ def friction_forces(
     effective = (weights**2 * inverse_mass[vertices]).sum(1)
     stop = 1.0 / (dt * effective.clamp(min=torch.finfo(normal.dtype).tiny))
     coulomb = mu * normal_force / speed.clamp(min=torch.finfo(normal.dtype).tiny)
-    c = torch.where(speed > 0, torch.minimum(coulomb, stop), torch.zeros_like(speed))
-    c = torch.where(normal_force > 0, c, torch.zeros_like(c))
+    c = torch.where(speed > 0, torch.minimum(coulomb, stop), stop)
+    c = torch.where((normal_force > 0) & (mu > 0), c, torch.zeros_like(c))
     force = -(c[:, None] * weights)[:, :, None] * v_t[:, None, :]
     coupling = -(c[:, None, None] * weights[:, :, None] * weights[:, None, :])
     jacobian = coupling[:, :, :, None, None] * tangent[:, None, None]

@@ -236,7 +236,8 @@ def dialect_options(dialect: Dialect) -> dict[str, Any]:
     - the wind has no velocity Jacobian in the implicit matrix;
     - the wind's face normals, the bending lookup's angles and the proximity sides come from
       cached world-space data that the original refreshes after each implicit solve (from the
-      step's start positions) and after a collision response that moved something, i.e. they
+      step's start positions after ``project_outside``) and after a collision response that
+      found impacts, i.e. they
       lag the positions by a step (``State.geometry_x``);
     - proximity: per cloth vertex, edge and face and per side only the closest pair whose
       closest points are interior is kept (``clothgrad.collision.closest_per_side``; pairs whose
@@ -254,7 +255,8 @@ def dialect_options(dialect: Dialect) -> dict[str, Any]:
     only non-conflicting impacts per pass, detects exact crossings and solves each zone by an
     augmented Lagrangian to ~1e-6; ours detects at a tenth of the thickness and solves exactly),
     so after an impact the trajectories agree to ~1e-4 of the cloth size, not to print precision.
-    The same list, with the measurements, is in docs/dialects.md.
+    The same list, with the measurements and the differences of both dialects from the original
+    code (handle anchors, polygon triangulation, several cloths), is in docs/dialects.md.
     """
     _check_dialect(dialect)
     if dialect == "diffsim":

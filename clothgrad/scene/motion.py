@@ -80,9 +80,10 @@ def evaluate_motion(motion: Motion, time: float) -> Transform:
     """The transform of a motion at ``time`` [s].
 
     Each component (translation, quaternion, scale) is a cubic Hermite spline through the keys
-    with Catmull-Rom tangents ``m_i = (p_{i+1} − p_{i−1}) / (t_{i+1} − t_{i−1})``, indices
-    clamped to the key range (so two keys give exactly linear motion); the quaternion is
-    normalised afterwards. Before the first key and after the last the end keys hold.
+    with Catmull-Rom tangents ``m_i = (p_{i+1} − p_{i−1}) / (t_{i+1} − t_{i−1})`` inside and zero
+    tangents at the first and last key, as ARCSim fills in key velocities (so a two-key motion
+    eases in and out: ``p0 + (3 s² − 2 s³)(p1 − p0)``); the quaternion is normalised afterwards.
+    Before the first key and after the last the end keys hold.
     """
     values = np.concatenate(
         [motion.translations, motion.rotations, motion.scales[:, None]], axis=1
@@ -198,11 +199,10 @@ def _transform_parts(d: Any, *, where: str) -> tuple[np.ndarray, np.ndarray, flo
 
 
 def _hermite(times: np.ndarray, values: np.ndarray, time: float) -> np.ndarray:
-    """Catmull-Rom Hermite interpolation of ``values`` [K, C] at ``times[0] < time < times[-1]``."""
-    count = len(times)
-    later = np.minimum(np.arange(count) + 1, count - 1)
-    earlier = np.maximum(np.arange(count) - 1, 0)
-    tangents = (values[later] - values[earlier]) / (times[later] - times[earlier])[:, None]
+    """Hermite interpolation of ``values`` [K, C] at ``times[0] < time < times[-1]``:
+    Catmull-Rom tangents at inner keys, zero at the end keys."""
+    tangents = np.zeros_like(values)
+    tangents[1:-1] = (values[2:] - values[:-2]) / (times[2:] - times[:-2])[:, None]
     i = int(np.searchsorted(times, time, side="right")) - 1
     h = times[i + 1] - times[i]
     s = (time - times[i]) / h

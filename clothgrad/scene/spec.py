@@ -44,8 +44,9 @@ class Transform:
 class Motion:
     """A scripted rigid motion: a spline of transforms over time (ARCSim ``motions``).
 
-    Interpolation is cubic Hermite per component with Catmull-Rom tangents clamped at the ends
-    (two keys give straight-line motion); outside the key range the end keys hold.
+    Interpolation is cubic Hermite per component with Catmull-Rom tangents at inner keys and
+    zero tangents at the first and last (ARCSim: two keys ease in and out); outside the key
+    range the end keys hold.
 
     Attributes:
         times: Key times [s], strictly increasing, shape [K].

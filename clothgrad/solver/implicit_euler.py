@@ -134,9 +134,12 @@ class _ContactTerms:
     def __init__(self, model: Model, x: torch.Tensor, v: torch.Tensor, mass: torch.Tensor, inputs: StepInputs):
         scene = model.scene
         contacts = inputs.contacts
-        self.model, self.v, self.detached = model, v, not inputs.contact_gradients
+        self.model, self.detached = model, not inputs.contact_gradients
         positions = torch.cat([x, inputs.obstacle_positions])
         velocities = torch.cat([v, inputs.obstacle_velocities])
+        # ∂f/∂x v runs over obstacle vertices too (they move during the step); only the
+        # repulsion's own value and blocks are detached by the original's cut
+        self.all_velocities = velocities
         inverse_mass = torch.cat([1.0 / mass, mass.new_zeros(model.obstacle_vertex_count)])
         if self.detached:
             positions, velocities, inverse_mass = positions.detach(), velocities.detach(), inverse_mass.detach()
@@ -151,14 +154,18 @@ class _ContactTerms:
         self.both = self.free[:, :, None] & self.free[:, None, :]
         self.rows = self.vertices[:, :, None].expand(-1, 4, 4)[self.both]
         self.cols = self.vertices[:, None, :].expand(-1, 4, 4)[self.both]
+        self.free_rows = self.free[:, :, None].expand(-1, 4, 4)
         self.extra_index: torch.Tensor | None = None
 
     def add_repulsion(self, force, jx_v, matrix, h: float):
         """Force [V, 3], ``∂f/∂x v`` [V, 3] and matrix with the repulsion; the grown pattern."""
         free, verts = self.free, self.vertices
         force = force.index_add(0, verts[free], self.repulsion.force[free])
+        rows = self.vertices[:, :, None].expand(-1, 4, 4)[self.free_rows]
+        cols = self.vertices[:, None, :].expand(-1, 4, 4)[self.free_rows]
+        coupling = torch.bmm(self.repulsion.jacobian[self.free_rows], self.all_velocities[cols].unsqueeze(-1))
+        jx_v = jx_v.index_add(0, rows, coupling.squeeze(-1))
         jx_blocks = self.repulsion.jacobian[self.both]
-        jx_v = jx_v.index_add(0, self.rows, torch.bmm(jx_blocks, self.v[self.cols].unsqueeze(-1)).squeeze(-1))
         pattern, static_index, self.extra_index = self.model.extended_pattern(self.rows, self.cols)
         grown = matrix.new_zeros(pattern.block_count, 3, 3).index_add(0, static_index, matrix)
         grown = grown.index_add(0, self.extra_index, -(h * h) * jx_blocks)
@@ -167,12 +174,10 @@ class _ContactTerms:
     def step_normal_force(self, v_next: torch.Tensor, h: float) -> torch.Tensor:
         """The repulsion force each pair exerts over a step ending at velocities ``v_next``
         ([V, 3] m/s), as the linearised system applies it: ``f_n − (∂f_n/∂d)·h n·Σ_k w_k v⁺_k``
-        over the pair's cloth vertices (the matrix has no obstacle blocks), clamped at 0 [N], [P]."""
+        (obstacle vertices at their scripted velocities), clamped at 0 [N], [P]."""
         rep = self.repulsion
-        cloth_velocity = torch.where(
-            self.free[:, :, None], v_next[self.vertices.clamp(max=self.model.vertex_count - 1)], 0.0
-        )
-        approach = torch.einsum("pk,pki,pi->p", rep.weights, cloth_velocity, rep.normal)
+        velocities = torch.cat([v_next, self.all_velocities[self.model.vertex_count:]])
+        approach = torch.einsum("pk,pki,pi->p", rep.weights, velocities[self.vertices], rep.normal)
         force = (rep.magnitude - rep.normal_stiffness * h * approach).clamp(min=0.0)
         return force.detach() if self.detached else force
 

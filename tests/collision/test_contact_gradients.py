@@ -11,8 +11,9 @@ Tolerance 1e-4 relative, difference step 1e-4 relative to each input's scale: th
 measured are 1e-9 to 1e-5. Larger steps change which pairs are in contact (the stacked sheets'
 v0 at 1e-3: 2e-2; their x0, perturbed on a 1 cm scale, already at 1e-4: 5e-2, so x0 uses 1e-5),
 smaller ones meet the forward solvers' round-off (~1e-12 of the loss); the thrown sheet's
-obstacle positions use 1e-5: at 1e-4 one friction pair of its second step crosses from sliding
-to sticking (its Coulomb drag reaches the drag that stops it) within the perturbation (1.8e-2). The
+obstacle positions use 3e-6: a friction pair of its second step crosses from sliding to sticking
+(its Coulomb drag reaches the drag that stops it) within larger perturbations (measured: 4e-3 at
+1e-4, 2e-4 at 1e-5, then 7e-7 at 3e-6 and 2e-6 at 1e-6, converging to autograd's value). The
 bending stiffness barely matters in three steps (derivative 7e-6 against 1e-3 for the others), so
 its step is 1e-3 (error 6e-5; 4e-4 at 1e-4, round-off). A missing term (e.g. the original code's
 cuts, tested below) shows up at 1e-1 or worse.
@@ -78,7 +79,7 @@ def point(sim: cg.Simulator, start: cg.State) -> dict[str, torch.Tensor]:
 
 # positions are perturbed on the scale of the motion (1 cm), not of their coordinates
 SCALES = {"x0": 0.01, "obstacle_vertices": 0.01, "v0": 1.0, "forces": 1e-3}
-STEPS_FD = {"bending": 1e-3, "x0": 1e-5, "obstacle_vertices": 1e-5}
+STEPS_FD = {"bending": 1e-3, "x0": 1e-5, "obstacle_vertices": 3e-6}
 
 
 @pytest.fixture(scope="module", params=["throw", "stacked"])

@@ -64,13 +64,15 @@ def test_bad_transforms_raise_naming_the_key(d, fragment):
     assert fragment in str(info.value)
 
 
-def test_two_key_motion_is_linear_and_holds_at_the_ends():
-    """Two keys give straight-line motion between them and hold the end keys outside."""
+def test_two_key_motion_eases_in_and_out_and_holds_at_the_ends():
+    """Two keys give ARCSim's zero-end-tangent spline, p0 + (3s² − 2s³)(p1 − p0), between them
+    and hold the end keys outside."""
     motion = motion_from_keys(
         [_key(1.0, translate=[0, 0, 0]), _key(3.0, translate=[2, -4, 6])], where="m"
     )
     for time in (1.0, 1.5, 2.0, 2.7, 3.0):
-        expected = (time - 1.0) / 2.0 * np.array([2.0, -4.0, 6.0])
+        s = (time - 1.0) / 2.0
+        expected = (3 * s**2 - 2 * s**3) * np.array([2.0, -4.0, 6.0])
         np.testing.assert_allclose(evaluate_motion(motion, time).translate, expected,
                                    atol=1e-15)
     np.testing.assert_array_equal(evaluate_motion(motion, 0.0).translate, [0, 0, 0])
