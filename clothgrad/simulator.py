@@ -22,7 +22,7 @@ from clothgrad.scene.spec import Scene
 from clothgrad.solver.implicit_euler import StepInputs, implicit_euler_step
 from clothgrad.solver.project_outside import project_outside
 from clothgrad.state import PARAM_SHAPES, Params, State
-from clothgrad.validation import check_tensor
+from clothgrad.validation import check_geometry, check_tensor
 
 ForceSchedule = Union[torch.Tensor, Callable[[int, State], torch.Tensor], None]
 TargetSchedule = Union[torch.Tensor, Callable[[int], torch.Tensor], None]
@@ -78,9 +78,13 @@ class Simulator:
             raise ValueError(f"collision_backward must be 'qr' or 'kkt', got {collision_backward!r}")
         if contact_gradients not in ("full", "original"):
             raise ValueError(f"contact_gradients must be 'full' or 'original', got {contact_gradients!r}")
+        self._options = dict(
+            dtype=dtype, device=device, max_speed=max_speed, collision_backward=collision_backward,
+            initial_intersections=initial_intersections, contact_gradients=contact_gradients,
+        )
         self.scene = scene
         self.dtype = dtype
-        self.device = torch.device(device)
+        self.device = _checked_device(device)
         self.max_speed = float(max_speed)
         self.collision_backward = collision_backward
         self.contact_gradients = contact_gradients
@@ -94,8 +98,22 @@ class Simulator:
         )
         self._stats: dict[int, dict] = {}
         self._last_close_pairs = 0
+        self._check_geometry(f"scene {scene.name}: the initial positions", self.model.initial_x)
         if self._detector is not None:
             self._check_start_is_intersection_free(initial_intersections)
+
+    # ------------------------------------------------------------------------------ pickling
+    def __getstate__(self) -> dict:
+        # Warp objects (BVHs, kernel launches) hold ctypes pointers: pickle what the simulator
+        # was built from and build it again on load
+        return {"scene": self.scene, "options": self._options}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["scene"], **state["options"])
+
+    def options(self) -> dict:
+        """The keyword arguments this simulator was built with (``Simulator(scene, **options)``)."""
+        return dict(self._options)
 
     # ----------------------------------------------------------------------------- properties
     @property
@@ -196,6 +214,7 @@ class Simulator:
                 ``CollisionResolutionError`` (a ``SimulationError``) when the collision response
                 cannot make the step intersection-free.
         """
+        _check_autograd_mode(state, params, forces, handle_targets, obstacle_vertices)
         params = self._checked_params(params)
         self._check_state(state)
         if obstacle_vertices is not None:
@@ -232,6 +251,7 @@ class Simulator:
         Returns:
             Positions [m], [T + 1, V, 3] (index 0 is the start state).
         """
+        _check_autograd_mode(state, params, forces, handle_targets, obstacle_vertices)
         if not isinstance(num_steps, int) or num_steps < 0:
             raise ValueError(f"num_steps must be a non-negative int, got {num_steps!r}")
         if checkpoint_every is not None and (not isinstance(checkpoint_every, int) or checkpoint_every < 1):
@@ -296,7 +316,8 @@ class Simulator:
             dt=self.dt,
             forces=forces,
             handle_targets=handle_targets,
-            handle_weights=self.model.handle_weights(n * self.dt),
+            # the original evaluates handles at the end of the step, as their targets
+            handle_weights=self.model.handle_weights((n + 1) * self.dt),
             contacts=contacts,
             obstacle_positions=obstacle_start,
             obstacle_velocities=obstacle_velocity,
@@ -320,7 +341,7 @@ class Simulator:
         record = {"physics_seconds": time.perf_counter() - clock}
         self._check_blow_up(n, x, v)
         # the original refreshes its cached geometry after the solve, and again after a
-        # collision response that moved something
+        # collision response that found impacts
         geometry_next = start
         if self._detector is not None:
             x, v, moved = self._respond(state, start, x, v, params, obstacle_start, obstacle_end, record)
@@ -328,7 +349,12 @@ class Simulator:
                 geometry_next = x
         # keyed by step: a checkpointed segment recomputed in backward overwrites its records
         self._stats[n] = record
-        return State(x=x, v=v, step=n + 1, geometry_x=geometry_next if self.scene.cached_geometry else None)
+        geometry_next = geometry_next if self.scene.cached_geometry else None
+        if torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (x, v, geometry_next)):
+            x, v = _FirstOrderOnly.apply(x, v)
+            if geometry_next is not None:
+                (geometry_next,) = _FirstOrderOnly.apply(geometry_next)
+        return State(x=x, v=v, step=n + 1, geometry_x=geometry_next)
 
     def _check_start_is_intersection_free(self, action: str) -> None:
         """Impact zones keep a state intersection-free only if it starts so."""
@@ -432,6 +458,13 @@ class Simulator:
         shape = (self.num_vertices, 3)
         check_tensor("state.x", state.x, shape, dtype=self.dtype, device=self.device)
         check_tensor("state.v", state.v, shape, dtype=self.dtype, device=self.device)
+        self._check_geometry("state.x", state.x)
+
+    def _check_geometry(self, name: str, positions: torch.Tensor) -> None:
+        """Degenerate faces, a collapsed cloth and (with collisions) coincident vertices are
+        rejected before a step runs (the contact solvers have no answer for them)."""
+        m = self.model
+        check_geometry(name, positions, m.face_indices, m.face_area, coincident_vertices=self._detector is not None)
 
     def _checked_params(self, params: Params | None) -> Params:
         if params is None:
@@ -451,6 +484,75 @@ class Simulator:
             if bool(getattr(params, name) < 0):
                 raise ValueError(f"params.{name} must be >= 0, got {float(getattr(params, name))}")
         return params
+
+
+def _checked_device(device: str | torch.device) -> torch.device:
+    """The simulator's device: the CPU, or a CUDA device both torch and Warp can use (the Warp
+    kernels run on it; docs/api.md says what runs where)."""
+    device = torch.device(device)
+    if device.type == "cpu":
+        return device
+    if device.type != "cuda":
+        raise ValueError(f"device must be 'cpu' or a CUDA device ('cuda', 'cuda:1', ...), got {str(device)!r}")
+    if not torch.cuda.is_available():
+        raise ValueError(
+            f"device {str(device)!r}: torch sees no CUDA device (torch {torch.__version__}, "
+            f"CUDA build: {torch.version.cuda or 'no'}); install a CUDA build of torch or use device='cpu'"
+        )
+    import warp as wp
+
+    if not wp.is_cuda_available():
+        raise ValueError(f"device {str(device)!r}: Warp finds no CUDA driver or device; use device='cpu'")
+    if device.index is None:
+        device = torch.device("cuda", torch.cuda.current_device())
+    return device
+
+
+_UNSUPPORTED_TRANSFORM = (
+    "clothgrad: {what} is not supported: the simulator's custom autograd Functions (Warp kernels, the "
+    "sparse solve and its adjoint, the zone QPs) give first-order reverse-mode gradients only. Use "
+    "loss.backward() or torch.autograd.grad (create_graph=False); for a batch, loop over its members"
+)
+
+
+def _check_autograd_mode(*inputs: object) -> None:
+    """torch.func transforms (grad, vmap, jacrev, jvp, ...) and forward-mode dual tensors would
+    fail inside a custom Function with a torch-internal message: refuse them here, clearly.
+
+    Args:
+        inputs: The user's inputs (states, params, tensors; anything else is skipped).
+    """
+    if torch._C._functorch.peek_interpreter_stack() is not None:
+        raise NotImplementedError(_UNSUPPORTED_TRANSFORM.format(what="a torch.func transform (grad, vmap, jacrev, jvp, ...)"))
+    tensors = []
+    for value in inputs:
+        if isinstance(value, State):
+            tensors += [value.x, value.v]
+        elif isinstance(value, Params):
+            tensors += list(value.tensors())
+        elif isinstance(value, torch.Tensor):
+            tensors.append(value)
+    if any(torch.autograd.forward_ad.unpack_dual(t).tangent is not None for t in tensors):
+        raise NotImplementedError(_UNSUPPORTED_TRANSFORM.format(what="forward-mode AD (dual tensors)"))
+
+
+class _FirstOrderOnly(torch.autograd.Function):
+    """The identity on a step's output tensors, whose backward refuses double backward.
+
+    Its gradient is the identity; it runs before the backward of anything inside the step, and
+    grad mode is on in a backward only under ``create_graph=True``, whose second derivatives
+    the simulator's Functions do not provide.
+    """
+
+    @staticmethod
+    def forward(ctx, *tensors):  # type: ignore[override]
+        return tuple(t.view_as(t) for t in tensors)
+
+    @staticmethod
+    def backward(ctx, *grads):  # type: ignore[override]
+        if torch.is_grad_enabled():
+            raise NotImplementedError(_UNSUPPORTED_TRANSFORM.format(what="double backward (create_graph=True)"))
+        return grads
 
 
 _STAT_KEYS = ("impacts", "zones", "zone_iterations", "qp_sizes", "rigid_zones", "proximity_pairs",
