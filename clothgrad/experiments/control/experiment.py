@@ -175,8 +175,8 @@ def _video(task: BasketTask, outcome: MethodResult, path: Path, title: str) -> P
     positions = outcome.positions[::frame_steps]
     path.parent.mkdir(parents=True, exist_ok=True)
     obstacles = [(sim.obstacle_vertices(0), sim.obstacle_faces)]
-    return render_video(path, positions, sim.faces, fps=1.0 / (frame_steps * sim.dt), obstacles=obstacles,
-                        dt=frame_steps * sim.dt)
+    times = [k * frame_steps * sim.dt for k in range(positions.shape[0])]
+    return render_video(path, positions, sim.faces, fps=1.0 / (frame_steps * sim.dt), obstacles=obstacles, times=times)
 
 
 def _plot(outcomes: dict[str, MethodResult], path: str | os.PathLike) -> None:
