@@ -15,14 +15,20 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import torch
+# torch, Warp and the simulator load inside the commands that use them: `--help` and input
+# errors come back without them
+from clothgrad.errors import SimulationError
+from clothgrad.scene import load_scene, scene_names
 
-from clothgrad import Scene, SimulationError, Simulator, load_scene, scene_names
+if TYPE_CHECKING:
+    import torch
+
+    from clothgrad import Scene, Simulator
 
 _MAX_DEFAULT_STEPS = 200
 _STEPS_WITHOUT_END_TIME = 50
-_MAX_VIDEO_FPS = 50.0
 
 
 class _InputError(Exception):
@@ -60,6 +66,8 @@ def _build_parser() -> argparse.ArgumentParser:
     experiment = commands.add_parser("experiment", help="run one of the paper's experiments")
     experiments = experiment.add_subparsers(dest="experiment", required=True, metavar="EXPERIMENT")
     _add_experiment_ablation(experiments)
+    _add_experiment_control(experiments)
+    _add_experiment_fidelity(experiments)
     bench = commands.add_parser("bench", help="run a benchmark")
     benchmarks = bench.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
     _add_bench_physics(benchmarks)
@@ -97,9 +105,12 @@ def _add_simulate(commands: argparse._SubParsersAction) -> None:
 
 
 def _run_simulate(args: argparse.Namespace) -> int:
+    scene = _load_scene(args)
+    import torch
+
+    from clothgrad import Simulator
     from clothgrad.viz import render_strip, render_video, write_frames
 
-    scene = _load_scene(args)
     try:
         sim = Simulator(
             scene,
@@ -118,17 +129,24 @@ def _run_simulate(args: argparse.Namespace) -> int:
     wall_time_s = time.perf_counter() - start
 
     faces = sim.faces
+    saved = _saved_steps(steps, scene.frame_steps)
+    frames = positions[saved]
     # all obstacles as one mesh, posed at every saved step (scripted motion)
-    obstacles = [(sim.obstacle_trajectory(steps), sim.obstacle_faces)] if sim.num_obstacle_vertices else []
-    mesh = sim.model.mesh if args.format == "obj" else None
-    write_frames(out / "frames", positions, faces, fmt=args.format, mesh=mesh)
-    render_strip(
-        out / "strip.png", positions, faces, obstacles=obstacles, title=scene.name, dt=sim.dt
+    obstacles = (
+        [(sim.obstacle_trajectory(steps)[saved], sim.obstacle_faces)] if sim.num_obstacle_vertices else []
     )
+    mesh = sim.model.mesh if args.format == "obj" else None
+    write_frames(out / "frames", frames, faces, fmt=args.format, mesh=mesh)
+    times = [k * sim.dt for k in saved]
+    render_strip(out / "strip.png", frames, faces, obstacles=obstacles, title=scene.name, times=times)
     if not args.no_video:
-        fps = min(_MAX_VIDEO_FPS, 1.0 / sim.dt)
-        render_video(out / "video.mp4", positions, faces, fps=fps, obstacles=obstacles, dt=sim.dt)
+        # one video frame per saved frame (the last one too, if steps is not a multiple of
+        # frame_steps): real time plays at 1 / frame_time
+        render_video(
+            out / "video.mp4", frames, faces, fps=1.0 / scene.frame_time, obstacles=obstacles, times=times
+        )
     summary = _summary(scene, sim, positions, steps, wall_time_s)
+    summary.update(frame_time=scene.frame_time, saved_steps=saved)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     print(f"{scene.name}: {steps} steps in {wall_time_s:.2f} s; wrote {out}")
     return 0
@@ -151,6 +169,13 @@ def _load_scene(args: argparse.Namespace) -> Scene:
         raise _InputError(message) from error
 
 
+def _saved_steps(steps: int, frame_steps: int) -> list[int]:
+    """The steps written as frames: every ``frame_steps``-th (the scene's frame time, as ARCSim
+    saves them) and the last."""
+    saved = list(range(0, steps + 1, frame_steps))
+    return saved if saved[-1] == steps else saved + [steps]
+
+
 def _default_steps(scene: Scene) -> int:
     """The scene's duration in steps, capped; a fixed count for scenes without an end."""
     if scene.end_time == float("inf"):
@@ -160,6 +185,7 @@ def _default_steps(scene: Scene) -> int:
 
 def _simulate(sim: Simulator, steps: int) -> torch.Tensor:
     """Positions [m], [steps + 1, V, 3], stepping with a progress bar (no autograd graph)."""
+    import torch
     from tqdm import tqdm
 
     state = sim.initial_state()
@@ -207,8 +233,12 @@ def _add_experiment_ablation(experiments: argparse._SubParsersAction) -> None:
     parser.add_argument("--repeats", type=_positive_int, default=3, help="timings per QP and mode; the fastest counts")
     parser.add_argument(
         "--repulsion", action=argparse.BooleanOptionalAction, default=True,
-        help="keep the scene's proximity repulsion (--no-repulsion: every contact is an impact, "
-        "which gives zones as large as the paper's)",
+        help="keep the scene's proximity repulsion (--no-repulsion: every contact is an impact)",
+    )
+    parser.add_argument(
+        "--dialect", choices=("diffsim", "arcsim"), default="diffsim",
+        help="diffsim (default): the paper's run, demo_collision.json as the original loaded it "
+        "(1000x stretching, 1e-4x bending); arcsim: the same fabric in SI units",
     )
     parser.add_argument("--quick", action="store_true", help="a seconds-long run: resolution 8, one timing")
     parser.add_argument("--json", type=Path, default=Path("results/ablation.json"), help="result file")
@@ -223,9 +253,94 @@ def _run_experiment_ablation(args: argparse.Namespace) -> int:
     plot = args.plot or args.json.with_suffix(".png")
     result = run_ablation(
         tuple(resolutions), steps=args.steps, repeats=1 if args.quick else args.repeats, repulsion=args.repulsion,
-        json_path=args.json, plot_path=plot, command=args.command_line,
+        dialect=args.dialect, json_path=args.json, plot_path=plot, command=args.command_line,
     )
     print(format_table(result))
+    print(f"wrote {args.json} and {plot}")
+    return 0
+
+
+# ------------------------------------------------------------------------ experiment control
+def _add_experiment_control(experiments: argparse._SubParsersAction) -> None:
+    parser = experiments.add_parser(
+        "control",
+        help="motion control, paper Table 3 (drop the cloth into the basket)",
+        description="Basket scene: corner forces by gradient descent through the simulator (ours), an FC "
+        "policy trained through it (ours_fc), the point-mass baseline and PPO (stable-baselines3); print "
+        "the table beside the paper's, write JSON, a plot of error against samples and an MP4 of the best rollout.",
+    )
+    parser.add_argument(
+        "--methods", nargs="+", choices=["ours", "ours_fc", "point_mass", "ppo"], default=None,
+        help="methods to run (default: all four)",
+    )
+    parser.add_argument(
+        "--budget", type=_positive_int, default=None,
+        help="samples for every selected method: rollouts for ours / ours_fc, environment steps for ppo "
+        "(default: 50 / 100 / 10000; --quick: 2 / 2 / 20)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the FC policy and PPO (default: 0)")
+    parser.add_argument("--quick", action="store_true", help="a seconds-long run: 0.6 s horizon, tiny budgets")
+    parser.add_argument("--json", type=Path, default=Path("results/control.json"), help="result file")
+    parser.add_argument("--plots", type=Path, default=None, help="folder of the plot, named as the JSON with .png (default: the JSON's)")
+    parser.add_argument("--video", type=Path, default=None, help="folder of the MP4 (default: the JSON's)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.set_defaults(run=_run_experiment_control)
+
+
+def _run_experiment_control(args: argparse.Namespace) -> int:
+    from clothgrad.experiments.control import METHODS, QUICK_BUDGETS, QUICK_SETTINGS, TaskSettings, format_table, run_control
+
+    methods = tuple(args.methods or METHODS)
+    budgets = dict(QUICK_BUDGETS) if args.quick else {}
+    if args.budget is not None:
+        budgets.update({method: args.budget for method in methods})
+    plot = (args.plots or args.json.parent) / args.json.with_suffix(".png").name
+    result = run_control(
+        methods, settings=QUICK_SETTINGS if args.quick else TaskSettings(), budgets=budgets, seed=args.seed,
+        json_path=args.json, plot_path=plot, video_dir=args.video or args.json.parent,
+        command=args.command_line, progress=not args.no_progress,
+    )
+    print(format_table(result))
+    print(f"wrote {args.json}, {plot}" + (f" and {result['video']}" if "video" in result else ""))
+    return 0
+
+
+# ---------------------------------------------------------------------- experiment fidelity
+def _add_experiment_fidelity(experiments: argparse._SubParsersAction) -> None:
+    parser = experiments.add_parser(
+        "fidelity",
+        help="compare a scene's simulation with an observed trajectory (paper eq. 23 per frame)",
+        description="Simulate SCENE from the observed frame 0 and print the simulation error "
+        "(mean vertex distance / cloth size) of every frame, E(X) over all frames and the first "
+        "frame's mean and max distance; write JSON and a plot.",
+    )
+    parser.add_argument("--scene", required=True, help="a JSON scene file (or a built-in scene)")
+    parser.add_argument("--dialect", choices=("arcsim", "diffsim"), default="diffsim",
+                        help="the scene file's conventions (default: diffsim, the original simulator)")
+    parser.add_argument("--material", default=None, help="a built-in scene's material")
+    parser.add_argument("--observed-frames", type=Path, required=True, metavar="DIR",
+                        help="folder of 0000_00.obj, 0001_00.obj, ... in the scene's vertex order")
+    parser.add_argument("--frames", type=_positive_int, default=None, help="frames to compare (default: all)")
+    parser.add_argument("--cloth-size", type=float, default=None,
+                        help="L [m] (default: the larger side of the cloth's material space)")
+    parser.add_argument("--json", type=Path, default=Path("results/fidelity.json"), help="result file")
+    parser.add_argument("--plot", type=Path, default=None, help="plot file (default: the JSON path with .png)")
+    parser.set_defaults(run=_run_experiment_fidelity)
+
+
+def _run_experiment_fidelity(args: argparse.Namespace) -> int:
+    from clothgrad.experiments.fidelity import format_report, run_fidelity
+
+    plot = args.plot or args.json.with_suffix(".png")
+    try:
+        result = run_fidelity(
+            args.scene, args.observed_frames, dialect=args.dialect, frames=args.frames, cloth_size=args.cloth_size,
+            scene_options={} if args.material is None else {"material": args.material},
+            json_path=args.json, plot_path=plot, command=args.command_line,
+        )
+    except (ValueError, OSError) as error:
+        raise _InputError(str(error)) from None
+    print(format_report(result))
     print(f"wrote {args.json} and {plot}")
     return 0
 
@@ -251,6 +366,8 @@ def _add_bench_physics(benchmarks: argparse._SubParsersAction) -> None:
 
 
 def _run_bench_physics(args: argparse.Namespace) -> int:
+    import torch
+
     from clothgrad.benchmarks import format_table, run_physics_benchmark
 
     result = run_physics_benchmark(

@@ -12,6 +12,7 @@ import torch
 from torch.autograd.function import once_differentiable
 from torch.utils.checkpoint import checkpoint
 
+from clothgrad.collision.closest_per_side import select_closest_per_side
 from clothgrad.collision.detect import ImpactDetector
 from clothgrad.collision.intersection import edge_face_crossings
 from clothgrad.errors import SimulationError
@@ -22,8 +23,9 @@ from clothgrad.scene.spec import Scene
 from clothgrad.solver.implicit_euler import StepInputs, implicit_euler_step
 from clothgrad.solver.linear import LinearSolver
 from clothgrad.solver.patterns import GrowingPattern
+from clothgrad.solver.project_outside import project_outside
 from clothgrad.state import PARAM_SHAPES, Params, State
-from clothgrad.validation import check_tensor
+from clothgrad.validation import check_geometry, check_tensor
 
 ForceSchedule = Union[torch.Tensor, Callable[[int, State], torch.Tensor], None]
 TargetSchedule = Union[torch.Tensor, Callable[[int], torch.Tensor], None]
@@ -79,9 +81,13 @@ class Simulator:
             raise ValueError(f"collision_backward must be 'qr' or 'kkt', got {collision_backward!r}")
         if contact_gradients not in ("full", "original"):
             raise ValueError(f"contact_gradients must be 'full' or 'original', got {contact_gradients!r}")
+        self._options = dict(
+            dtype=dtype, device=device, max_speed=max_speed, collision_backward=collision_backward,
+            initial_intersections=initial_intersections, contact_gradients=contact_gradients,
+        )
         self.scene = scene
         self.dtype = dtype
-        self.device = torch.device(device)
+        self.device = _checked_device(device)
         self.max_speed = float(max_speed)
         self.collision_backward = collision_backward
         self.contact_gradients = contact_gradients
@@ -98,8 +104,22 @@ class Simulator:
         self._stats: dict[int, dict] = {}
         self._fallback_warned = False
         self._last_close_pairs = 0
+        self._check_geometry(f"scene {scene.name}: the initial positions", self.model.initial_x)
         if self._detector is not None:
             self._check_start_is_intersection_free(initial_intersections)
+
+    # ------------------------------------------------------------------------------ pickling
+    def __getstate__(self) -> dict:
+        # Warp objects (BVHs, kernel launches) hold ctypes pointers: pickle what the simulator
+        # was built from and build it again on load
+        return {"scene": self.scene, "options": self._options}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["scene"], **state["options"])
+
+    def options(self) -> dict:
+        """The keyword arguments this simulator was built with (``Simulator(scene, **options)``)."""
+        return dict(self._options)
 
     # ----------------------------------------------------------------------------- properties
     @property
@@ -200,6 +220,7 @@ class Simulator:
                 ``CollisionResolutionError`` (a ``SimulationError``) when the collision response
                 cannot make the step intersection-free.
         """
+        _check_autograd_mode(state, params, forces, handle_targets, obstacle_vertices)
         params = self._checked_params(params)
         self._check_state(state)
         if obstacle_vertices is not None:
@@ -236,6 +257,7 @@ class Simulator:
         Returns:
             Positions [m], [T + 1, V, 3] (index 0 is the start state).
         """
+        _check_autograd_mode(state, params, forces, handle_targets, obstacle_vertices)
         if not isinstance(num_steps, int) or num_steps < 0:
             raise ValueError(f"num_steps must be a non-negative int, got {num_steps!r}")
         if checkpoint_every is not None and (
@@ -269,18 +291,18 @@ class Simulator:
                 self, done, count, forces, handle_targets, obstacle_vertices, state.step,
                 recomputed=checkpoint_every is not None,
             )
-            inputs = run.inputs(state.x, state.v, params)
+            inputs = run.inputs(state.x, state.v, state.geometry_x, params)
             if checkpoint_every is None:
-                xs, v = run(*inputs)
+                xs, v, geometry_x = run(*inputs)
             elif run.explicit:
-                xs, v = _CheckpointedSegment.apply(run, *inputs)
+                xs, v, geometry_x = _CheckpointedSegment.apply(run, *inputs)
             else:
                 # a callable schedule may use tensors that are no input (a policy's weights):
                 # torch's non-reentrant checkpointing finds them, at the price of keeping the
                 # segment's graph nodes (not their saved tensors) until backward
-                xs, v = checkpoint(run, *inputs, use_reentrant=False)
+                xs, v, geometry_x = checkpoint(run, *inputs, use_reentrant=False)
             positions.extend(xs.unbind(0))
-            state = State(x=xs[-1], v=v, step=state.step + count)
+            state = State(x=xs[-1], v=v, step=state.step + count, geometry_x=geometry_x)
             done += count
         return torch.stack(positions)
 
@@ -304,15 +326,21 @@ class Simulator:
         else:
             obstacle_start, obstacle_end = obstacle_vertices.unbind(0)
         obstacle_velocity = (obstacle_end - obstacle_start) / self.dt
+        geometry_x = None
+        if self.scene.cached_geometry:
+            geometry_x = state.x if state.geometry_x is None else state.geometry_x
+        contacts = self._close_pairs(state.x, obstacle_start, geometry_x)
         inputs = StepInputs(
             dt=self.dt,
             forces=forces,
             handle_targets=handle_targets,
-            handle_weights=self.model.handle_weights(n * self.dt),
-            contacts=self._close_pairs(state.x, obstacle_start),
+            # the original evaluates handles at the end of the step, as their targets
+            handle_weights=self.model.handle_weights((n + 1) * self.dt),
+            contacts=contacts,
             obstacle_positions=obstacle_start,
             obstacle_velocities=obstacle_velocity,
             contact_gradients=self.contact_gradients == "full",
+            geometry_x=geometry_x,
             linear_solver=self._linear_solver,
             contact_pattern=None if recomputed else self._contact_pattern,
         )
@@ -321,20 +349,32 @@ class Simulator:
             x, v = implicit_euler_step(self.model, state.x, state.v, params, inputs)
         except FloatingPointError as error:
             raise SimulationError(n, str(error)) from error
-        solve = self._linear_solver.last_report
-        record = {
-            "physics_seconds": time.perf_counter() - clock,
-            "linear_solver": solve.method if solve.reason is None else f"{solve.method} ({solve.reason})",
-            "analysis_seconds": solve.analysis_seconds,
-            "factorization_seconds": solve.factorization_seconds,
-            "solve_seconds": solve.solve_seconds,
-        }
+        start = state.x
+        if self.scene.project_outside and contacts is not None and contacts.count:
+            mass = params.density * self.model.vertex_area
+            inverse_mass = torch.cat([1.0 / mass, mass.new_zeros(self.num_obstacle_vertices)])
+            shift = project_outside(
+                torch.cat([state.x, obstacle_start]), contacts, inverse_mass,
+                self.scene.magic.projection_thickness, self.num_vertices,
+            )
+            start, x = state.x + shift, x + shift
+        record = {"physics_seconds": time.perf_counter() - clock, **self._linear_solver.step_record()}
         self._check_blow_up(n, x, v)
+        # the original refreshes its cached geometry after the solve, and again after a
+        # collision response that found impacts
+        geometry_next = start
         if self._detector is not None:
-            x, v = self._respond(state, x, v, params, obstacle_start, obstacle_end, record)
+            x, v, moved = self._respond(state, start, x, v, params, obstacle_start, obstacle_end, record)
+            if moved:
+                geometry_next = x
         # keyed by step: a checkpointed segment recomputed in backward overwrites its records
         self._stats[n] = record
-        return State(x=x, v=v, step=n + 1)
+        geometry_next = geometry_next if self.scene.cached_geometry else None
+        if torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (x, v, geometry_next)):
+            x, v = _FirstOrderOnly.apply(x, v)
+            if geometry_next is not None:
+                (geometry_next,) = _FirstOrderOnly.apply(geometry_next)
+        return State(x=x, v=v, step=n + 1, geometry_x=geometry_next)
 
     def _check_start_is_intersection_free(self, action: str) -> None:
         """Impact zones keep a state intersection-free only if it starts so."""
@@ -351,27 +391,46 @@ class Simulator:
                 raise ValueError(message)
             warnings.warn(message, stacklevel=3)
 
-    def _close_pairs(self, x: torch.Tensor, obstacle_start: torch.Tensor) -> ContactPairs | None:
+    def _close_pairs(
+        self, x: torch.Tensor, obstacle_start: torch.Tensor, geometry_x: torch.Tensor | None
+    ) -> ContactPairs | None:
         """Pairs within the repulsion thickness at the start of the step (``None`` when the
-        scene disables proximity or collisions)."""
+        scene disables proximity or collisions); in the ``diffsim`` dialect only the closest
+        pair per primitive and side, with its geometry (``closest_per_side``)."""
         if self._detector is None or "proximity" in self.scene.disable:
             return None
         m = self.model
-        positions = torch.cat([x, obstacle_start]).detach()
-        vertices, edge_edge, pair = self._detector.close_pairs(positions, self.scene.magic.repulsion_thickness)
+        positions = torch.cat([x, obstacle_start])
+        vertices, edge_edge, pair = self._detector.close_pairs(positions.detach(), self.scene.magic.repulsion_thickness)
+        weights = normal = None
+        primitive_area = m.primitive_vertex_area, m.primitive_face_area, m.primitive_edge_area
+        if self.scene.proximity_selection == "closest_per_side":
+            cached = torch.cat([x if geometry_x is None else geometry_x, obstacle_start])
+            selected = select_closest_per_side(positions, cached, vertices, edge_edge, pair, m.proximity_adjacency)
+            vertices, edge_edge, pair = vertices[selected.rows], edge_edge[selected.rows], pair[selected.rows]
+            weights, normal = selected.weights, selected.normal
+            primitive_area = m.contact_areas(obstacle_start.detach())
+        vertex_area, face_area, edge_area = primitive_area
         vf, ee = pair[~edge_edge], pair[edge_edge]
         area = positions.new_zeros(pair.shape[0])
-        area[~edge_edge] = torch.minimum(m.primitive_vertex_area[vf[:, 0]], m.primitive_face_area[vf[:, 1]])
-        area[edge_edge] = torch.minimum(m.primitive_edge_area[ee[:, 0]], m.primitive_edge_area[ee[:, 1]])
+        area[~edge_edge] = torch.minimum(vertex_area[vf[:, 0]], face_area[vf[:, 1]])
+        area[edge_edge] = torch.minimum(edge_area[ee[:, 0]], edge_area[ee[:, 1]])
         self._last_close_pairs = int(pair.shape[0])
-        return ContactPairs(vertices=vertices, edge_edge=edge_edge, stiffness=self.scene.magic.collision_stiffness * area)
+        return ContactPairs(
+            vertices=vertices, edge_edge=edge_edge, stiffness=self.scene.magic.collision_stiffness * area,
+            weights=weights, normal=normal,
+        )
 
     def _respond(
-        self, state: State, x_tilde: torch.Tensor, v: torch.Tensor, params: Params,
+        self, state: State, start: torch.Tensor, x_tilde: torch.Tensor, v: torch.Tensor, params: Params,
         obstacle_start: torch.Tensor, obstacle_end: torch.Tensor, record: dict,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Impact zones: candidate positions → collision-free positions, velocities from them
-        (unchanged where no impact was found)."""
+    ) -> tuple[torch.Tensor, torch.Tensor, bool]:
+        """Impact zones: candidate positions → collision-free positions; velocities from the
+        start positions ``start`` (after any projection) where an impact was found.
+
+        Returns:
+            ``(x, v, moved)``: ``moved`` when impacts were resolved.
+        """
         mass = params.density * self.model.vertex_area
         x, stats = resolve_impacts(
             self._detector, state.x, x_tilde, obstacle_start, obstacle_end, mass, self._response, step=state.step,
@@ -392,8 +451,8 @@ class Simulator:
                 stacklevel=4,
             )
         if stats.impacts == 0:
-            return x_tilde, v
-        return x, (x - state.x) / self.dt
+            return x_tilde, v, False
+        return x, (x - start) / self.dt, True
 
     def stats(self) -> dict[str, list]:
         """Per-step collision statistics of the steps since the last ``rollout`` began, one entry
@@ -438,6 +497,13 @@ class Simulator:
         shape = (self.num_vertices, 3)
         check_tensor("state.x", state.x, shape, dtype=self.dtype, device=self.device)
         check_tensor("state.v", state.v, shape, dtype=self.dtype, device=self.device)
+        self._check_geometry("state.x", state.x)
+
+    def _check_geometry(self, name: str, positions: torch.Tensor) -> None:
+        """Degenerate faces, a collapsed cloth and (with collisions) coincident vertices are
+        rejected before a step runs (the contact solvers have no answer for them)."""
+        m = self.model
+        check_geometry(name, positions, m.face_indices, m.face_area, coincident_vertices=self._detector is not None)
 
     def _checked_params(self, params: Params | None) -> Params:
         if params is None:
@@ -457,6 +523,75 @@ class Simulator:
             if bool(getattr(params, name) < 0):
                 raise ValueError(f"params.{name} must be >= 0, got {float(getattr(params, name))}")
         return params
+
+
+def _checked_device(device: str | torch.device) -> torch.device:
+    """The simulator's device: the CPU, or a CUDA device both torch and Warp can use (the Warp
+    kernels run on it; docs/api.md says what runs where)."""
+    device = torch.device(device)
+    if device.type == "cpu":
+        return device
+    if device.type != "cuda":
+        raise ValueError(f"device must be 'cpu' or a CUDA device ('cuda', 'cuda:1', ...), got {str(device)!r}")
+    if not torch.cuda.is_available():
+        raise ValueError(
+            f"device {str(device)!r}: torch sees no CUDA device (torch {torch.__version__}, "
+            f"CUDA build: {torch.version.cuda or 'no'}); install a CUDA build of torch or use device='cpu'"
+        )
+    import warp as wp
+
+    if not wp.is_cuda_available():
+        raise ValueError(f"device {str(device)!r}: Warp finds no CUDA driver or device; use device='cpu'")
+    if device.index is None:
+        device = torch.device("cuda", torch.cuda.current_device())
+    return device
+
+
+_UNSUPPORTED_TRANSFORM = (
+    "clothgrad: {what} is not supported: the simulator's custom autograd Functions (Warp kernels, the "
+    "sparse solve and its adjoint, the zone QPs) give first-order reverse-mode gradients only. Use "
+    "loss.backward() or torch.autograd.grad (create_graph=False); for a batch, loop over its members"
+)
+
+
+def _check_autograd_mode(*inputs: object) -> None:
+    """torch.func transforms (grad, vmap, jacrev, jvp, ...) and forward-mode dual tensors would
+    fail inside a custom Function with a torch-internal message: refuse them here, clearly.
+
+    Args:
+        inputs: The user's inputs (states, params, tensors; anything else is skipped).
+    """
+    if torch._C._functorch.peek_interpreter_stack() is not None:
+        raise NotImplementedError(_UNSUPPORTED_TRANSFORM.format(what="a torch.func transform (grad, vmap, jacrev, jvp, ...)"))
+    tensors = []
+    for value in inputs:
+        if isinstance(value, State):
+            tensors += [value.x, value.v]
+        elif isinstance(value, Params):
+            tensors += list(value.tensors())
+        elif isinstance(value, torch.Tensor):
+            tensors.append(value)
+    if any(torch.autograd.forward_ad.unpack_dual(t).tangent is not None for t in tensors):
+        raise NotImplementedError(_UNSUPPORTED_TRANSFORM.format(what="forward-mode AD (dual tensors)"))
+
+
+class _FirstOrderOnly(torch.autograd.Function):
+    """The identity on a step's output tensors, whose backward refuses double backward.
+
+    Its gradient is the identity; it runs before the backward of anything inside the step, and
+    grad mode is on in a backward only under ``create_graph=True``, whose second derivatives
+    the simulator's Functions do not provide.
+    """
+
+    @staticmethod
+    def forward(ctx, *tensors):  # type: ignore[override]
+        return tuple(t.view_as(t) for t in tensors)
+
+    @staticmethod
+    def backward(ctx, *grads):  # type: ignore[override]
+        if torch.is_grad_enabled():
+            raise NotImplementedError(_UNSUPPORTED_TRANSFORM.format(what="double backward (create_graph=True)"))
+        return grads
 
 
 _STAT_KEYS = ("impacts", "zones", "zone_iterations", "qp_sizes", "qp_solvers", "rigid_zones", "fallbacks", "proximity_pairs",
@@ -495,16 +630,19 @@ class _Segment:
         """Whether every tensor the segment depends on is one of its ``inputs`` (no callable)."""
         return not any(callable(schedule) for schedule in self.schedules)
 
-    def inputs(self, x: torch.Tensor, v: torch.Tensor, params: Params) -> tuple[torch.Tensor, ...]:
-        """The segment's tensor inputs: start state, parameters, slices of tensor schedules."""
-        return (x, v, *params.tensors(), *self._slices)
+    def inputs(
+        self, x: torch.Tensor, v: torch.Tensor, geometry_x: torch.Tensor | None, params: Params
+    ) -> tuple[torch.Tensor | None, ...]:
+        """The segment's inputs: start state (``geometry_x`` may be ``None``), parameters,
+        slices of tensor schedules."""
+        return (x, v, geometry_x, *params.tensors(), *self._slices)
 
-    def __call__(self, x: torch.Tensor, v: torch.Tensor, *tensors: torch.Tensor):
+    def __call__(self, x: torch.Tensor, v: torch.Tensor, geometry_x: torch.Tensor | None, *tensors: torch.Tensor):
         count = len(dataclasses.fields(Params))
         params = Params.from_tensors(tensors[:count])
         slices = iter(tensors[count:])
         forces, targets, obstacles = (next(slices) if isinstance(s, torch.Tensor) else s for s in self.schedules)
-        state = State(x=x, v=v, step=self.start)
+        state = State(x=x, v=v, step=self.start, geometry_x=geometry_x)
         xs = []
         for k in range(self.offset, self.offset + self.count):
             local = k - self.offset
@@ -523,7 +661,7 @@ class _Segment:
                 o = None if obstacles is None else obstacles[local : local + 2]
             state = self.sim._step(state, params, f, t, o, recomputed=self.recomputed)
             xs.append(state.x)
-        return torch.stack(xs), state.v
+        return torch.stack(xs), state.v, state.geometry_x
 
 
 class _CheckpointedSegment(torch.autograd.Function):
@@ -544,15 +682,20 @@ class _CheckpointedSegment(torch.autograd.Function):
     # and returns ∂L/∂u = (∂S/∂u)ᵀ ∂L/∂y by reverse-mode through the recorded steps.
     @staticmethod
     @once_differentiable
-    def backward(ctx, grad_xs, grad_v):  # type: ignore[override]
-        inputs = [t.detach().requires_grad_(t.requires_grad) for t in ctx.saved_tensors]
+    def backward(ctx, *grad_outputs):  # type: ignore[override]
+        inputs = [None if t is None else t.detach().requires_grad_(t.requires_grad) for t in ctx.saved_tensors]
         with torch.enable_grad():
-            xs, v = ctx.segment(*inputs)
-        wanted = [i for i, t in enumerate(inputs) if t.requires_grad]
+            outputs = ctx.segment(*inputs)
+        wanted = [i for i, t in enumerate(inputs) if t is not None and t.requires_grad]
+        pairs = [
+            (y, g if g is not None else torch.zeros_like(y))
+            for y, g in zip(outputs, grad_outputs)
+            if isinstance(y, torch.Tensor) and y.requires_grad
+        ]
         grads = [None] * len(inputs)
-        if wanted and (xs.requires_grad or v.requires_grad):
-            outputs, seeds = zip(*[(y, g) for y, g in ((xs, grad_xs), (v, grad_v)) if y.requires_grad])
-            found = torch.autograd.grad(outputs, [inputs[i] for i in wanted], seeds, allow_unused=True)
+        if wanted and pairs:
+            recorded, seeds = zip(*pairs)
+            found = torch.autograd.grad(recorded, [inputs[i] for i in wanted], seeds, allow_unused=True)
             for i, grad in zip(wanted, found):
                 grads[i] = grad
         return (None, *grads)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from dataclasses import dataclass
 
 import torch
@@ -17,11 +18,24 @@ class State:
         v: Vertex velocities [m/s], shape [V, 3].
         step: Number of steps taken since the initial state (time = step · dt); handle
             schedules and scripted motions are evaluated from it.
+        geometry_x: Positions [m], [V, 3], at which the ``diffsim`` dialect's cached
+            world-space data (face and vertex normals, dihedral angles of the bending lookup)
+            were last computed; the original refreshes them after each implicit solve (from the
+            step's start positions) and after a collision response that found impacts.
+            ``None`` means ``x`` (a fresh state). Other dialects ignore it.
     """
 
     x: torch.Tensor
     v: torch.Tensor
     step: int = 0
+    geometry_x: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.step, bool) or not isinstance(self.step, numbers.Integral):
+            raise TypeError(f"State.step must be an int (steps since the initial state), got {self.step!r}")
+        if self.step < 0:
+            raise ValueError(f"State.step must be >= 0 (steps since the initial state), got {self.step}")
+        self.step = int(self.step)
 
 
 PARAM_SHAPES: dict[str, tuple[int, ...]] = {
@@ -46,7 +60,7 @@ class Params:
 
     Attributes:
         density: Area density [kg/m²], shape [].
-        stretching: Stretching table [N/m], shape [6, 4] (DESIGN §2.1).
+        stretching: Stretching table [N/m], shape [6, 4] (docs/method.md §1.2).
         bending: Bending table [N·m], shape [3, 5].
         wind_velocity: Wind velocity [m/s], shape [3].
         gravity: Gravitational acceleration [m/s²], shape [3].

@@ -1,4 +1,4 @@
-"""The ARCSim/DiffSim JSON scene loader (``shared/data/README.md`` §3.1), strict.
+"""The ARCSim/DiffSim JSON scene loader (docs/scenes.md), strict.
 
 Every key at every level is checked against the keys ARCSim/DiffSim read; an unknown key, a
 value of the wrong type or out of range raises ``ValueError`` naming the key path
@@ -12,7 +12,7 @@ parent (ARCSim's layout keeps ``conf/`` beside ``meshes/`` and ``materials/``), 
 package does not ship. The package data comes before the parent because its ``init_mat`` files
 are marked ``scaled_units``; the original files' numbers are the same but carry no such mark.
 
-Dialects (DESIGN §2.1b, README §1.3–1.4): material tables are ``file × scale × multiplier ×
+Dialects (docs/dialects.md): material tables are ``file × scale × multiplier ×
 thicken``, where ``scale`` is the dialect's load-time scaling: DiffSim multiplies every file's
 stretching by 1e3 and bending by 1e-4; ``arcsim`` takes the file as SI, except for files in
 DiffSim's scaled units (``scaled_units``), which it converts to SI with the same factors. So a
@@ -107,7 +107,7 @@ def load_scene_file(
         path: The scene file.
         dialect: ``"arcsim"`` (material files as SI, exact lookups, wind Jacobian in the
             implicit matrix) or ``"diffsim"`` (the original differentiable simulator: files
-            scaled on load, tabulated stretching, unfolded bending, no wind Jacobian).
+            scaled on load and its model conventions: ``clothgrad.scene.loader.dialect_options``).
         **overrides: Replace values of the file: ``dt`` [s] (keeps ``frame_steps``; the frame
             time becomes ``dt × frame_steps``), ``frame_steps`` (keeps the frame time unless
             ``dt`` is given too), ``gravity`` [m/s², 3], ``wind_velocity`` [m/s, 3], ``material``
@@ -133,7 +133,7 @@ def load_scene_file(
     _check_override_names(overrides, OVERRIDES)
     material = overrides.pop("material", None)
     material_override = None if material is None else load_material(material)
-    data = read_jsonc(path)
+    data = _read_scene_json(path)
     try:
         scene = _parse_scene(data, path.parent, dialect, material_override, name=str(path))
     except FileNotFoundError as error:
@@ -141,6 +141,21 @@ def load_scene_file(
     except ValueError as error:
         raise ValueError(f"{path}: {error}") from error
     return apply_overrides(scene, overrides)
+
+
+def _read_scene_json(path: Path) -> Any:
+    """The parsed scene file; an empty, binary or non-JSON file (an OBJ mesh, say) is named as such."""
+    expected = "a scene file is a JSON object with 'frame_time' and 'cloths' (docs/scenes.md)"
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a text file; {expected}") from None
+    if not text.strip():
+        raise ValueError(f"{path}: the file is empty; {expected}")
+    try:
+        return read_jsonc(path)
+    except ValueError as error:
+        raise ValueError(f"{path}: {error.__cause__ or error} (not valid JSON; {expected})") from error
 
 
 def build_material(
@@ -153,7 +168,7 @@ def build_material(
     bending_mult: float = 1.0,
     damping: float = 0.0,
 ) -> MaterialSpec:
-    """The physical material of a scene's material entry (README §1.3–1.4).
+    """The physical material of a scene's material entry (docs/dialects.md).
 
     ``density = file × density_mult × thicken``; ``stretching = file × (s × stretching_mult ×
     thicken)`` and ``bending = file × (b × bending_mult × thicken)`` with the dialect's load
@@ -203,13 +218,55 @@ def build_material(
 
 
 def dialect_options(dialect: Dialect) -> dict[str, Any]:
-    """The ``Scene`` fields a dialect fixes: lookups and the wind Jacobian (DESIGN §2.1b)."""
+    """The ``Scene`` fields a dialect fixes.
+
+    ``"arcsim"`` is ARCSim's model in SI units: exact stretching lookup, bending stiffness at
+    |θ|, the wind's velocity Jacobian in the implicit matrix, every close pair repelled.
+
+    ``"diffsim"`` is the original differentiable simulator (DiffSim, Liang et al. 2019) as its
+    code ran; with these conventions the wind scene reproduces that code's own trajectories to
+    their print precision (4e-7 m) until the first impact (``clothgrad experiment fidelity``):
+
+    - material files are scaled on load, stretching ×1e3 and bending ×1e-4, before the scene's
+      multipliers and ``thicken`` (``build_material``);
+    - stretching coefficients come from a 30³ table over Green strain, read trilinearly;
+    - the bending stiffness is read at the signed dihedral angle measured about ``x0 − x1``
+      (folds one way read column 0), in the table row of the edge's material direction folded
+      into [0°, 90°] (DiffSim's lookup pads by reflection, which folds as ARCSim does);
+    - the wind has no velocity Jacobian in the implicit matrix;
+    - the wind's face normals, the bending lookup's angles and the proximity sides come from
+      cached world-space data that the original refreshes after each implicit solve (from the
+      step's start positions after ``project_outside``) and after a collision response that
+      found impacts, i.e. they
+      lag the positions by a step (``State.geometry_x``);
+    - proximity: per cloth vertex, edge and face and per side only the closest pair whose
+      closest points are interior is kept (``clothgrad.collision.closest_per_side``; pairs whose
+      unnormalized normal has ``|n|² < 1e-6`` m⁴ are skipped, which removes every vertex–face
+      pair of cloth with triangles under 5e-4 m²), a pair kept by both its primitives counts
+      twice, and obstacle primitives enter the stiffness with their world areas;
+    - friction is bounded by μ × the repulsion force at the start of the step
+      (``friction_bound="start"``; ``arcsim`` bounds it by the normal force the step applies);
+    - after the implicit solve, ``project_outside`` moves vertices closer than the projection
+      thickness out along the pair normals (detached) before ``x += h v``.
+
+    Not reproduced: the same degeneracy test in DiffSim's impact detection (it would switch off
+    collisions of triangles under 5e-4 m², every triangle of the 32² and 64² pyramids, while the
+    paper's Table 1 reports impact zones there); the impact zones themselves (the original adds
+    only non-conflicting impacts per pass, detects exact crossings and solves each zone by an
+    augmented Lagrangian to ~1e-6; ours detects at a tenth of the thickness and solves exactly),
+    so after an impact the trajectories agree to ~1e-4 of the cloth size, not to print precision.
+    The same list, with the measurements and the differences of both dialects from the original
+    code (handle anchors, polygon triangulation, several cloths), is in docs/dialects.md.
+    """
     _check_dialect(dialect)
     if dialect == "diffsim":
-        return {"dialect": dialect, "stretching_lookup": "tabulated",
-                "bending_lookup": "unfolded", "wind_jacobian": False}
+        return {"dialect": dialect, "stretching_lookup": "tabulated", "bending_lookup": "signed",
+                "wind_jacobian": False, "cached_geometry": True,
+                "proximity_selection": "closest_per_side", "project_outside": True,
+                "friction_bound": "start"}
     return {"dialect": dialect, "stretching_lookup": "direct", "bending_lookup": "folded",
-            "wind_jacobian": True}
+            "wind_jacobian": True, "cached_geometry": False, "proximity_selection": "all",
+            "project_outside": False, "friction_bound": "step"}
 
 
 def transform_mesh(mesh: TriMesh, transform: Transform) -> TriMesh:

@@ -1,4 +1,4 @@
-"""One linearised backward-Euler step (Baraff–Witkin; DESIGN §2.2).
+"""One linearised backward-Euler step (Baraff–Witkin; docs/method.md §2).
 
 ``A Δv = b`` with ``A = M − h ∂f/∂v − h² ∂f/∂x`` and ``b = h (f + h ∂f/∂x v)``; then
 ``v⁺ = v + Δv`` and ``x⁺ = x + h v⁺``. Every quantity is a differentiable torch expression of
@@ -8,6 +8,7 @@ linear solve carry their own exact adjoints.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import torch
@@ -41,9 +42,13 @@ class StepInputs:
         obstacle_velocities: Obstacle vertex velocities during the step [m/s], [Vo, 3].
         contact_gradients: Differentiate repulsion and friction (``False``: their forces and
             blocks are constants of the backward pass, the original code's cut).
+        geometry_x: Positions [m], [V, 3], whose face normals the wind and whose dihedral
+            angles the bending lookup read when the scene caches world-space geometry (the
+            ``diffsim`` dialect; ``State.geometry_x``); ``None``: the current positions.
         linear_solver: Factorizes the implicit matrix (keeps its symbolic analyses between
-            steps; its ``last_report`` describes the step's solve).
-        contact_pattern: The block pattern grown by contacts, kept between steps.
+            steps; its ``reports`` describe the step's factorizations).
+        contact_pattern: The block pattern grown by contacts, kept between steps (``None``: one
+            of the step's own, static pattern plus its contact blocks).
     """
 
     dt: float
@@ -54,6 +59,7 @@ class StepInputs:
     obstacle_positions: torch.Tensor | None = None
     obstacle_velocities: torch.Tensor | None = None
     contact_gradients: bool = True
+    geometry_x: torch.Tensor | None = None
     linear_solver: LinearSolver = field(default_factory=LinearSolver)
     contact_pattern: GrowingPattern | None = None
 
@@ -69,6 +75,7 @@ def implicit_euler_step(
     h = inputs.dt
     scene = model.scene
     cols = model.block_cols
+    geometry_x = x if inputs.geometry_x is None else inputs.geometry_x
 
     stretch_f, stretch_j = stretching_forces(
         x, model.face_indices_i32, model.face_weight_u, model.face_weight_v, model.face_area,
@@ -76,10 +83,10 @@ def implicit_euler_step(
     )
     bend_f, bend_j = bending_forces(
         x, model.hinge_indices, model.hinge_rest_length, model.hinge_rest_area, model.hinge_rest_angle,
-        model.hinge_row, params.bending, signed_curvature=scene.bending_lookup == "unfolded",
+        model.hinge_row, params.bending, signed_lookup=scene.bending_lookup == "signed", lookup_x=geometry_x,
     )
     wind_f, wind_j = wind_forces(
-        x, v, model.face_indices_i32, model.face_area, params.wind_velocity, params.wind_density,
+        geometry_x, v, model.face_indices_i32, model.face_area, params.wind_velocity, params.wind_density,
         params.wind_drag, with_jacobian=scene.wind_jacobian,
     )
 
@@ -107,50 +114,98 @@ def implicit_euler_step(
     jx_v = block_matvec(jx, cols, model.block_row_scatter, v)
     pattern = model.pattern
     if inputs.contacts is not None and inputs.contacts.count:
-        if inputs.contact_pattern is None:
-            inputs.contact_pattern = GrowingPattern(model.pattern)
-        force, jx_v, matrix, pattern = _add_contacts(model, x, v, mass, inputs, force, jx_v, matrix, h)
+        contact = _ContactTerms(model, x, v, mass, inputs)
+        force, jx_v, matrix, pattern = contact.add_repulsion(force, jx_v, matrix, h)
+        if contact.has_friction:
+            if scene.friction_bound == "step":
+                # Coulomb bounds the friction impulse by μ × the normal impulse the step applies,
+                # not by the repulsion force at its start: at a fast touchdown the latter is far
+                # larger (the implicit solve lets the cloth come to rest in the layer instead).
+                # The normal forces are read off the step without friction (friction is
+                # tangential: on a flat contact it leaves them unchanged).
+                v_frictionless = v + block_solve(matrix, h * (force + h * jx_v), pattern, inputs.linear_solver)
+                normal_force = contact.step_normal_force(v_frictionless, h)
+            else:
+                normal_force = contact.repulsion.magnitude
+            force, matrix = contact.add_friction(force, matrix, normal_force, h)
     rhs = h * (force + h * jx_v)
     dv = block_solve(matrix, rhs, pattern, inputs.linear_solver)
     v_next = v + dv
     return x + h * v_next, v_next
 
 
-def _add_contacts(model: Model, x, v, mass, inputs: StepInputs, force, jx_v, matrix, h: float):
-    """Add the contacts' repulsion and friction to the force, ``∂f/∂x v`` and the matrix (whose
-    pattern grows by the blocks between cloth vertices of cloth–cloth pairs).
+class _ContactTerms:
+    """The contacts' repulsion and friction in the implicit system (the matrix pattern grows by
+    the blocks between cloth vertices of cloth–cloth pairs).
 
     A crumpled 64 × 64 cloth has ~100k close pairs whose 1.8M blocks between cloth vertices fall
-    onto ~92k distinct blocks: the pair blocks are summed into the pattern once per term
-    (``index_add`` with the term's factor), and ``∂f/∂x v`` is read off the summed blocks.
+    onto ~92k distinct blocks: the pairs' blocks, [P, 4, 4, 3, 3], are summed into the pattern by
+    one ``index_add`` per term over all their slots (those with an obstacle vertex, which has no
+    block, into a block that is dropped), not copied out slot by slot first.
     """
-    contacts = inputs.contacts
-    scene = model.scene
-    positions = torch.cat([x, inputs.obstacle_positions])
-    velocities = torch.cat([v, inputs.obstacle_velocities])
-    inverse_mass = torch.cat([1.0 / mass, mass.new_zeros(model.obstacle_vertex_count)])
-    if not inputs.contact_gradients:
-        positions, velocities, inverse_mass = positions.detach(), velocities.detach(), inverse_mass.detach()
-    repulsion = repulsion_forces(positions, contacts, scene.magic.repulsion_thickness)
-    verts = contacts.vertices
-    free = verts < model.vertex_count
-    mu = torch.where(free.all(1), scene.friction, scene.obstacle_friction).to(x.dtype)
-    friction_f, friction_jv = friction_forces(
-        velocities, verts, repulsion.weights, repulsion.normal, repulsion.magnitude, mu, inverse_mass, h
-    )
-    cloth = free.nonzero(as_tuple=True)
-    force = force.index_add(0, verts[cloth], (repulsion.force + friction_f)[cloth])
-    # every slot (k, l) of every pair is summed; slots with an obstacle vertex (no block: the
-    # obstacles are not unknowns) go to a block that is dropped
-    both = free[:, :, None] & free[:, None, :]
-    keys = verts[:, :, None] * model.vertex_count + verts[:, None, :]
-    pattern, static_index, located = inputs.contact_pattern.locate(keys[both])
-    dropped = pattern.block_count
-    slot = torch.full(keys.shape, dropped, dtype=torch.int64, device=x.device).masked_scatter(both, located).reshape(-1)
-    blocks = matrix.new_zeros(dropped + 1, 3, 3)
-    contact_jx = blocks.index_add(0, slot, repulsion.jacobian.reshape(-1, 3, 3))[:dropped]
-    contact_jv = blocks.index_add(0, slot, friction_jv.reshape(-1, 3, 3))[:dropped]
-    jx_v = jx_v + block_matvec(contact_jx, pattern.cols.to(x.device), inputs.contact_pattern.row_scatter(x.device), v)
-    grown = (-(h * h)) * contact_jx - h * contact_jv
-    grown = grown.index_add(0, static_index, matrix)
-    return force, jx_v, grown, pattern
+
+    def __init__(self, model: Model, x: torch.Tensor, v: torch.Tensor, mass: torch.Tensor, inputs: StepInputs):
+        scene = model.scene
+        contacts = inputs.contacts
+        self.model, self.detached = model, not inputs.contact_gradients
+        positions = torch.cat([x, inputs.obstacle_positions])
+        velocities = torch.cat([v, inputs.obstacle_velocities])
+        # ∂f/∂x v runs over obstacle vertices too (they move during the step); only the
+        # repulsion's own value and blocks are detached by the original's cut
+        self.all_velocities = velocities
+        inverse_mass = torch.cat([1.0 / mass, mass.new_zeros(model.obstacle_vertex_count)])
+        if self.detached:
+            positions, velocities, inverse_mass = positions.detach(), velocities.detach(), inverse_mass.detach()
+            if contacts.weights is not None:
+                contacts = dataclasses.replace(contacts, weights=contacts.weights.detach(), normal=contacts.normal.detach())
+        self.velocities, self.inverse_mass = velocities, inverse_mass
+        self.repulsion = repulsion_forces(positions, contacts, scene.magic.repulsion_thickness)
+        self.vertices = contacts.vertices
+        self.free = self.vertices < model.vertex_count
+        self.mu = torch.where(self.free.all(1), scene.friction, scene.obstacle_friction).to(x.dtype)
+        self.has_friction = bool((self.mu > 0).any())
+        both = self.free[:, :, None] & self.free[:, None, :]
+        keys = self.vertices[:, :, None] * model.vertex_count + self.vertices[:, None, :]
+        patterns = inputs.contact_pattern if inputs.contact_pattern is not None else GrowingPattern(model.pattern)
+        self.pattern, self.static_index, located = patterns.locate(keys[both])
+        self.slots = (
+            torch.full(keys.shape, self.pattern.block_count, dtype=torch.int64, device=x.device)
+            .masked_scatter(both, located)
+            .reshape(-1)
+        )
+
+    def _summed(self, blocks: torch.Tensor, factor: float) -> torch.Tensor:
+        """``factor ×`` the pairs' blocks [P, 4, 4, 3, 3] summed onto the pattern, [B, 3, 3]."""
+        count = self.pattern.block_count
+        summed = blocks.new_zeros(count + 1, 3, 3).index_add(0, self.slots, blocks.reshape(-1, 3, 3), alpha=factor)
+        return summed[:count]
+
+    def add_repulsion(self, force, jx_v, matrix, h: float):
+        """Force [V, 3], ``∂f/∂x v`` [V, 3] and matrix with the repulsion; the grown pattern."""
+        free, verts = self.free, self.vertices
+        cloth = free.nonzero(as_tuple=True)
+        force = force.index_add(0, verts[cloth], self.repulsion.force[cloth])
+        coupling = torch.einsum("pklij,plj->pki", self.repulsion.jacobian, self.all_velocities[verts])
+        jx_v = jx_v.index_add(0, verts[cloth], coupling[cloth])
+        grown = self._summed(self.repulsion.jacobian, -(h * h)).index_add(0, self.static_index, matrix)
+        return force, jx_v, grown, self.pattern
+
+    def step_normal_force(self, v_next: torch.Tensor, h: float) -> torch.Tensor:
+        """The repulsion force each pair exerts over a step ending at velocities ``v_next``
+        ([V, 3] m/s), as the linearised system applies it: ``f_n − (∂f_n/∂d)·h n·Σ_k w_k v⁺_k``
+        (obstacle vertices at their scripted velocities), clamped at 0 [N], [P]."""
+        rep = self.repulsion
+        velocities = torch.cat([v_next, self.all_velocities[self.model.vertex_count:]])
+        approach = torch.einsum("pk,pki,pi->p", rep.weights, velocities[self.vertices], rep.normal)
+        force = (rep.magnitude - rep.normal_stiffness * h * approach).clamp(min=0.0)
+        return force.detach() if self.detached else force
+
+    def add_friction(self, force, matrix, normal_force: torch.Tensor, h: float):
+        """Force and matrix with friction bounded by ``μ × normal_force`` [N], [P] (after
+        ``add_repulsion``)."""
+        rep = self.repulsion
+        friction_f, friction_jv = friction_forces(
+            self.velocities, self.vertices, rep.weights, rep.normal, normal_force, self.mu, self.inverse_mass, h
+        )
+        force = force.index_add(0, self.vertices[self.free], friction_f[self.free])
+        return force, matrix + self._summed(friction_jv, -h)

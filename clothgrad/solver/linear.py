@@ -1,4 +1,4 @@
-"""Sparse direct solve of the implicit system and its adjoint (paper §3.2, DESIGN §2.2).
+"""Sparse direct solve of the implicit system and its adjoint (paper §3.2, docs/method.md §2, §5.3).
 
 The matrix ``A = M − h ∂f/∂v − h² ∂f/∂x`` is given by its 3 × 3 blocks on a ``BlockPattern``. With
 the positive semidefinite element blocks it is symmetric positive definite, and it is factorized
@@ -105,6 +105,8 @@ class LinearSolver:
 
     Attributes:
         last_report: The ``SolveReport`` of the latest factorization (``None`` before any).
+        reports: The reports since the last ``step_record`` (a step may factorize twice: the
+            ``arcsim`` dialect's friction bound reads the normal forces off a first solve).
     """
 
     def __init__(self, *, method: SolveMethod = "auto"):
@@ -113,6 +115,7 @@ class LinearSolver:
         self.method = method
         self._analyses: dict[int, _Analysis] = {}
         self.last_report: SolveReport | None = None
+        self.reports: list[SolveReport] = []
 
     def factorize(self, pattern: BlockPattern, blocks: np.ndarray) -> Factorization:
         """Factorize the matrix with ``blocks`` [B, 3, 3] (float64) on ``pattern``."""
@@ -121,7 +124,21 @@ class LinearSolver:
         else:
             factorization = self._cholesky_or_lu(pattern, blocks)
         self.last_report = factorization.report
+        self.reports.append(factorization.report)
         return factorization
+
+    def step_record(self) -> dict[str, object]:
+        """The ``reports`` since the last call as one step's statistics (then cleared):
+        ``linear_solver`` (``"cholesky"``, or ``"lu (<reason>)"`` if any factorization fell back),
+        and the summed ``analysis_seconds``, ``factorization_seconds`` and ``solve_seconds``."""
+        reports, self.reports = self.reports, []
+        fallback = next((r for r in reports if r.method == "lu"), None)
+        return {
+            "linear_solver": "cholesky" if fallback is None else f"lu ({fallback.reason})",
+            "analysis_seconds": sum(r.analysis_seconds for r in reports),
+            "factorization_seconds": sum(r.factorization_seconds for r in reports),
+            "solve_seconds": sum(r.solve_seconds for r in reports),
+        }
 
     def _cholesky_or_lu(self, pattern: BlockPattern, blocks: np.ndarray) -> Factorization:
         try:

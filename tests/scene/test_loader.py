@@ -125,14 +125,16 @@ def test_demo_wind_init_mat_is_the_same_physics_in_both_dialects(dialect):
 
 
 def test_dialect_sets_lookups_and_wind_jacobian(tmp_path):
-    """diffsim selects tabulated/unfolded/no wind Jacobian; arcsim direct/folded/Jacobian."""
+    """diffsim selects DiffSim's conventions (tabulated stretching, signed bending lookup, no wind
+    Jacobian, cached geometry, closest pair per side, project_outside); arcsim ARCSim's."""
     path = _write(tmp_path, _scene())
+    fields = ("stretching_lookup", "bending_lookup", "wind_jacobian", "cached_geometry", "proximity_selection",
+              "project_outside")
     diffsim = load_scene_file(path, dialect="diffsim")
-    assert (diffsim.stretching_lookup, diffsim.bending_lookup, diffsim.wind_jacobian) == (
-        "tabulated", "unfolded", False)
+    assert tuple(getattr(diffsim, f) for f in fields) == (
+        "tabulated", "signed", False, True, "closest_per_side", True)
     arcsim = load_scene_file(path)
-    assert (arcsim.stretching_lookup, arcsim.bending_lookup, arcsim.wind_jacobian) == (
-        "direct", "folded", True)
+    assert tuple(getattr(arcsim, f) for f in fields) == ("direct", "folded", True, False, "all", False)
     with pytest.raises(ValueError, match="dialect must be one of"):
         load_scene_file(path, dialect="ARCSim")
 
@@ -353,3 +355,20 @@ def test_load_scene_accepts_a_path_with_dialect(tmp_path):
     assert scene.dialect == "diffsim"
     with pytest.raises(FileNotFoundError):
         load_scene(str(tmp_path / "absent.json"))
+
+
+def test_empty_binary_and_non_json_files_say_a_scene_is_json(tmp_path):
+    """An empty file, a binary file and an OBJ mesh given as a scene name the file and say that
+    a scene file is JSON (not just "Expecting value: line 1 column 1")."""
+    empty = tmp_path / "empty.json"
+    empty.write_text("")
+    obj = tmp_path / "flag.obj"
+    obj.write_text((DATA_DIR / "meshes" / "big_flag.obj").read_text())
+    binary = tmp_path / "noise.json"
+    binary.write_bytes(bytes(range(128, 256)))
+    for path, fragment in ((empty, "the file is empty"), (obj, "line 1 column 1 (char 0) (not valid JSON"),
+                           (binary, "not a text file")):
+        with pytest.raises(ValueError) as info:
+            load_scene(str(path))
+        assert str(path) in str(info.value) and fragment in str(info.value)
+        assert "a scene file is a JSON object" in str(info.value)
