@@ -362,6 +362,7 @@ def _add_bench_physics(benchmarks: argparse._SubParsersAction) -> None:
         "--json", type=Path, default=Path("results/bench_physics.json"), help="result file"
     )
     parser.add_argument("--float32", action="store_true", help="benchmark float32")
+    _add_threads(parser)
     parser.set_defaults(run=_run_bench_physics)
 
 
@@ -374,6 +375,7 @@ def _run_bench_physics(args: argparse.Namespace) -> int:
         tuple(args.resolutions),
         steps=args.steps,
         dtype=torch.float32 if args.float32 else torch.float64,
+        threads=args.threads,
         json_path=args.json,
         command=args.command_line,
     )
@@ -395,9 +397,12 @@ def _add_bench_collisions(benchmarks: argparse._SubParsersAction) -> None:
         help="pyramid resolutions (default: 16 32)",
     )
     parser.add_argument("--steps", type=_positive_int, default=3, help="steps per resolution")
+    parser.add_argument("--dialect", choices=("arcsim", "diffsim"), default="arcsim", help="scene dialect")
+    parser.add_argument("--backward", action="store_true", help="also time the backward of a recorded rollout")
     parser.add_argument(
         "--json", type=Path, default=Path("results/bench_collisions.json"), help="result file"
     )
+    _add_threads(parser)
     parser.set_defaults(run=_run_bench_collisions)
 
 
@@ -405,11 +410,19 @@ def _run_bench_collisions(args: argparse.Namespace) -> int:
     from clothgrad.benchmarks import format_collision_table, run_collision_benchmark
 
     result = run_collision_benchmark(
-        tuple(args.resolutions), steps=args.steps, json_path=args.json, command=args.command_line
+        tuple(args.resolutions), steps=args.steps, dialect=args.dialect, backward=args.backward,
+        threads=args.threads, json_path=args.json, command=args.command_line,
     )
     print(format_collision_table(result))
     print(f"wrote {args.json}")
     return 0
+
+
+def _add_threads(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--threads", type=_positive_int, default=None,
+        help="threads for torch and the BLAS libraries (default: as set, e.g. by OMP_NUM_THREADS)",
+    )
 
 
 def _positive_int(text: str) -> int:

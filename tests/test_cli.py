@@ -67,10 +67,15 @@ def test_bench_physics_writes_documented_json(tmp_path: Path):
     assert result["cases"][0]["vertices"] == 25
     case_keys = {
         "name", "vertices", "forward_s_mean", "forward_s_std", "forward_backward_s_per_step",
-        "backward_over_forward", "first_call_s",
+        "backward_over_forward", "first_call_s", "assembly_s", "analysis_s", "factorization_s", "solve_s",
+        "backward_s_per_step",
     }
     assert all(case_keys <= case.keys() for case in result["cases"])
-    assert {"platform", "processor", "cpu_count"} <= result["machine"].keys()
+    for case in result["cases"]:
+        parts = case["assembly_s"] + case["analysis_s"] + case["factorization_s"] + case["solve_s"]
+        assert 0 < case["factorization_s"] and 0 < parts <= case["forward_s_mean"] * (1 + 1e-9)
+    assert {"platform", "processor", "cpu_count", "threads"} <= result["machine"].keys()
+    assert result["machine"]["threads"]["torch"] >= 1 and result["machine"]["threads"]["libraries"]
     assert {"python", "torch", "warp", "numpy", "scipy"} <= result["versions"].keys()
     assert result["dtype"] == "float64" and result["command"].startswith("clothgrad bench physics")
 
@@ -84,6 +89,8 @@ def test_bench_collisions_reports_impacts_and_time_shares(tmp_path: Path):
     assert case["resolution"] == 8 and case["vertices"] == 81
     assert case["impacts_mean"] > 0 and case["zones_mean"] >= 1
     assert 0 < case["physics_share"] + case["detection_share"] + case["qp_share"] <= 1.0 + 1e-9
+    assert case["dialect"] == "arcsim" and case["fallback_steps"] == 0 and case["linear_solvers"] == ["cholesky"]
+    assert case["qp_count"] >= case["sparse_qps"] >= 0 and case["backward_s_per_step"] is None
 
 
 def test_experiment_ablation_quick_writes_table_json_and_plot(tmp_path: Path, capsys):

@@ -11,12 +11,17 @@ Per case, in a fresh :class:`~clothgrad.Simulator`:
 - ``first_call_s``: the first ``rollout(1)`` (in the first case of a process this includes
   loading or JIT-compiling the Warp kernels);
 - ``forward_s_mean`` / ``forward_s_std``: ``steps`` single ``sim.step`` calls under
-  ``torch.no_grad`` after two warm-up steps;
+  ``torch.no_grad`` after two warm-up steps; of which (means, from ``sim.stats()``)
+  ``analysis_s`` (symbolic analyses: 0 once the pattern is analysed), ``factorization_s``,
+  ``solve_s`` and ``assembly_s`` (the rest of the implicit step: forces, blocks, assembly);
 - ``forward_backward_s_per_step``: a ``rollout(steps)`` with ``params.density`` and
   ``params.stretching`` requiring grad, loss ``positions.square().mean()``, ``backward()``; the
   total time divided by ``steps``;
 - ``backward_over_forward``: in that same run, the time of ``backward()`` over the time of the
-  recording forward rollout.
+  recording forward rollout; ``backward_s_per_step`` that backward time per step.
+
+``threads`` runs everything with that many threads in torch and the BLAS libraries (the JSON's
+``machine.threads`` lists what ran).
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ import numpy as np
 import torch
 
 from clothgrad import Scene, Simulator, load_scene
-from clothgrad.benchmarks.environment import format_columns, library_versions, machine_info, write_json
+from clothgrad.benchmarks.environment import format_columns, library_versions, machine_info, thread_limit, write_json
 from clothgrad.mesh import grid_mesh
 from clothgrad.scene import ClothSpec, HandleSpec
 
@@ -44,7 +49,11 @@ _TABLE_COLUMNS = (
     ("first_call_s", "first call [s]", "{:.3f}"),
     ("forward_s_mean", "forward [s/step]", "{:.4f}"),
     ("forward_s_std", "± std", "{:.4f}"),
+    ("assembly_s", "assembly", "{:.4f}"),
+    ("factorization_s", "factor", "{:.4f}"),
+    ("solve_s", "solve", "{:.4f}"),
     ("forward_backward_s_per_step", "fwd+bwd [s/step]", "{:.4f}"),
+    ("backward_s_per_step", "bwd", "{:.4f}"),
     ("backward_over_forward", "bwd/fwd", "{:.2f}"),
 )
 
@@ -54,6 +63,7 @@ def run_physics_benchmark(
     *,
     steps: int = 10,
     dtype: torch.dtype = torch.float64,
+    threads: int | None = None,
     json_path: str | os.PathLike | None = None,
     command: str | None = None,
 ) -> dict[str, Any]:
@@ -63,6 +73,7 @@ def run_physics_benchmark(
         resolutions: Cells per side n of the hanging n × n sheets ((n + 1)² vertices).
         steps: Steps timed per measurement (>= 1).
         dtype: ``torch.float64`` or ``torch.float32``.
+        threads: Threads for torch and the BLAS libraries (``None``: as they are).
         json_path: Where to write the result as JSON (parent folders are created); ``None``
             writes nothing.
         command: The command line recorded in the result (default: ``sys.argv`` joined).
@@ -79,11 +90,14 @@ def run_physics_benchmark(
     if not isinstance(steps, int) or steps < 1:
         raise ValueError(f"steps must be a positive int, got {steps!r}")
     scenes = [_without_contact(s) for s in [hanging_sheet(n) for n in resolutions] + [load_scene("wind")]]
+    with thread_limit(threads):
+        cases = [_time_case(scene, steps=steps, dtype=dtype) for scene in scenes]
+        machine = machine_info()
     result = {
-        "cases": [_time_case(scene, steps=steps, dtype=dtype) for scene in scenes],
+        "cases": cases,
         "steps": steps,
         "dtype": str(dtype).removeprefix("torch."),
-        "machine": machine_info(),
+        "machine": machine,
         "versions": library_versions(),
         "command": " ".join(sys.argv) if command is None else command,
     }
@@ -141,6 +155,7 @@ def _time_case(scene: Scene, *, steps: int, dtype: torch.dtype) -> dict[str, Any
         sim.rollout(1)
         first_call_s = time.perf_counter() - start
         forward = _forward_step_times(sim, steps)
+        split = physics_split(sim.stats())
     forward_s, backward_s = _forward_backward_times(sim, steps)
     return {
         "name": scene.name,
@@ -149,16 +164,33 @@ def _time_case(scene: Scene, *, steps: int, dtype: torch.dtype) -> dict[str, Any
         "first_call_s": first_call_s,
         "forward_s_mean": statistics.fmean(forward),
         "forward_s_std": statistics.stdev(forward) if len(forward) > 1 else 0.0,
+        **split,
         "forward_backward_s_per_step": (forward_s + backward_s) / steps,
+        "backward_s_per_step": backward_s / steps,
         "backward_over_forward": backward_s / forward_s,
     }
 
 
+def physics_split(stats: dict[str, list]) -> dict[str, float]:
+    """Mean seconds per step of the implicit step's parts, from ``Simulator.stats()``:
+    ``analysis_s``, ``factorization_s``, ``solve_s`` and ``assembly_s`` (the rest of
+    ``physics_seconds``: forces, blocks, contacts, assembly)."""
+    mean = statistics.fmean
+    parts = {
+        "analysis_s": mean(stats["analysis_seconds"]),
+        "factorization_s": mean(stats["factorization_seconds"]),
+        "solve_s": mean(stats["solve_seconds"]),
+    }
+    return {"assembly_s": mean(stats["physics_seconds"]) - sum(parts.values()), **parts}
+
+
 def _forward_step_times(sim: Simulator, steps: int) -> list[float]:
-    """Seconds of each of ``steps`` single steps, after warm-up steps (call under no_grad)."""
+    """Seconds of each of ``steps`` single steps, after warm-up steps (call under no_grad);
+    ``sim.stats()`` then holds the timed steps alone."""
     state = sim.initial_state()
     for _ in range(_WARM_UP_STEPS):
         state = sim.step(state)
+    sim.rollout(0, state=state)  # resets the statistics
     times = []
     for _ in range(steps):
         start = time.perf_counter()
