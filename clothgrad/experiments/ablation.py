@@ -34,6 +34,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 
 from clothgrad import Simulator, State, load_scene
 from clothgrad.benchmarks.environment import format_columns, library_versions, machine_info, write_json
@@ -226,10 +227,16 @@ def _relative_difference(a, b, names: tuple[str, ...]) -> float:
     relative to the largest entry of any of the four in either result (entries that vanish in
     exact arithmetic carry only round-off)."""
     fields = ("x_tilde", "G", "h", "w_diag")
-    scale = max(float(np.abs(getattr(r, name)).max(initial=0.0)) for r in (a, b) for name in fields)
+
+    def values(result, name):
+        # a sparse zone's G gradient is a SciPy matrix on G's pattern, the same in both modes
+        value = getattr(result, name)
+        return value.data if sp.issparse(value) else value
+
+    scale = max(float(np.abs(values(r, name)).max(initial=0.0)) for r in (a, b) for name in fields)
     if scale == 0:
         return 0.0
-    return max(float(np.abs(getattr(a, name) - getattr(b, name)).max(initial=0.0)) for name in names) / scale
+    return max(float(np.abs(values(a, name) - values(b, name)).max(initial=0.0)) for name in names) / scale
 
 
 def _summary(sizes: list[int], times: list[float]) -> dict[str, float]:

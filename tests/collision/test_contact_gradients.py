@@ -181,3 +181,19 @@ def test_gradient_through_the_step_impulse_friction_bound(name):
     report = cg.gradcheck(loss, {name: inputs[name]}, scales=SCALES, step=STEPS_FD.get(name, 1e-4), tolerance=TOLERANCE)
     assert abs(report.checks[name][0].analytic) > 1e-8
     assert report.ok, str(report)
+
+
+@pytest.mark.parametrize("name", ["v0", "x0", "density"])
+def test_gradient_through_the_sparse_zone_path_matches_finite_differences(case, name, monkeypatch):
+    """With every zone QP on the sparse path (interior point forward, per-component QR backward)
+    the gradient through contact still matches central differences, as on the dense path."""
+    import clothgrad.response.impact_zones as impact_zones
+
+    monkeypatch.setattr(impact_zones, "DENSE_QP_ENTRIES", 0)
+    kind, sim, loss, start = case
+    inputs = point(sim, start)
+    loss(**inputs)
+    assert set(sum(sim.stats()["qp_solvers"], [])) == {"sparse"}
+    report = cg.gradcheck(loss, {name: inputs[name]}, scales=SCALES, step=STEPS_FD.get(name, 1e-4), tolerance=TOLERANCE)
+    assert abs(report.checks[name][0].analytic) > 1e-8
+    assert report.ok, f"{kind}\n{report}"
