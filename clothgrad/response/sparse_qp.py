@@ -26,7 +26,9 @@ the same zone. The solution is accepted with the dense path's test (relative KKT
 multipliers grow without bound; ``λ / Σλ`` is then a Farkas certificate (``Gᵀ y ≈ 0``,
 ``hᵀ y > 0``), and the solve raises an infeasible ``QPError``. Measured and not kept: starting
 from the previous impact-zone pass's solution (21 instead of 23 iterations) or from its active
-constraints with violated ones joining (3–4 runs, no faster in all).
+constraints with violated ones joining (3–4 runs, no faster in all); Gondzio's centrality
+correctors (10 % fewer iterations, each an extra refined solve: slower in all); Mehrotra's
+least-squares starting point (no fewer iterations).
 
 **Backward.** The kept (active) constraints couple only the coordinates they touch: the adjoint
 system of the QR method (comment above ``qp_backward_qr``) splits into independent blocks, one per
