@@ -680,10 +680,28 @@ def record_backwards() -> Iterator[list[RecordedBackward]]:
         _recordings[:] = [r for r in _recordings if r is not recorded]
 
 
-def record_backward(call: RecordedBackward) -> None:
-    """Add a backward call to every ``record_backwards`` block in progress."""
+def save_zone_solution(ctx, sol: QPSolution, problem: tuple, mode: str) -> None:
+    """Keep a zone QP's solution and problem data for its backward (``zone_gradients``).
+
+    They ride on a saved empty tensor, as the implicit solve's factorization does (see
+    ``solver.linear._BlockSolve``): freed with the saved tensors under checkpointing and
+    recomputed for backward, where anything kept on ``ctx`` would live as long as the graph.
+    """
+    carrier = torch.empty(0)
+    carrier.qp = (sol, problem)
+    ctx.save_for_backward(carrier)
+    ctx.mode = mode
+
+
+def zone_gradients(ctx, grad_z: torch.Tensor) -> QPGradient:
+    """The backward of a zone QP saved by ``save_zone_solution`` for ``∂L/∂z`` (recorded in every
+    ``record_backwards`` block in progress); the adjoint is derived above ``qp_backward_qr``."""
+    (carrier,) = ctx.saved_tensors
+    sol, problem = carrier.qp
+    grad = grad_z.detach().cpu().numpy()
     for recorded in _recordings:
-        recorded.append(call)
+        recorded.append(RecordedBackward(sol=sol, problem=problem, grad_z=grad.copy()))
+    return ADJOINTS[ctx.mode](sol, *problem, grad)
 
 
 class ZoneQP(torch.autograd.Function):
@@ -695,9 +713,6 @@ class ZoneQP(torch.autograd.Function):
     same call with keyword options.
     """
 
-    # The solution and problem data ride on a saved empty tensor, as the implicit solve's
-    # factorization does (see solver.linear._BlockSolve): freed with the saved tensors under
-    # checkpointing, recomputed for backward.
     @staticmethod
     def forward(ctx, x_tilde, G, h, w_diag, mode, tol, max_iterations=None):  # type: ignore[override]
         if mode not in ADJOINTS:
@@ -713,21 +728,14 @@ class ZoneQP(torch.autograd.Function):
             w_diag = w_diag.detach().cpu().numpy()
         problem = (x_tilde.detach().cpu().numpy(), w_diag, G.detach().cpu().numpy(), h.detach().cpu().numpy())
         sol = solve_zone_qp(*problem, tol=tol, max_iterations=max_iterations)
-        carrier = torch.empty(0)
-        carrier.qp = (sol, problem)
-        ctx.save_for_backward(carrier)
-        ctx.mode = mode
+        save_zone_solution(ctx, sol, problem, mode)
         return torch.as_tensor(sol.z, dtype=x_tilde.dtype, device=x_tilde.device)
 
     # The adjoint is derived in the comment above qp_backward_qr (both modes solve the same system).
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_z):  # type: ignore[override]
-        (carrier,) = ctx.saved_tensors
-        sol, problem = carrier.qp
-        grad = grad_z.detach().cpu().numpy()
-        record_backward(RecordedBackward(sol=sol, problem=problem, grad_z=grad.copy()))
-        grads = ADJOINTS[ctx.mode](sol, *problem, grad)
+        grads = zone_gradients(ctx, grad_z)
         like = dict(dtype=grad_z.dtype, device=grad_z.device)
         return (
             torch.as_tensor(grads.x_tilde, **like),

@@ -55,12 +55,12 @@ from clothgrad.response.qp import (
     QPError,
     QPGradient,
     QPSolution,
-    RecordedBackward,
     _as_problem,
     kkt_adjoint,
     kkt_residual,
     qr_adjoint,
-    record_backward,
+    save_zone_solution,
+    zone_gradients,
 )
 from clothgrad.solver.cholesky import CholeskyPattern, cholesky_solve
 
@@ -397,30 +397,20 @@ class SparseZoneQP(torch.autograd.Function):
     """The zone QP with a sparse ``G`` as a differentiable map ``(x̃, G's nonzeros, h, w) ↦ z*``
     (float64; solved on the CPU). ``sparse_zone_qp`` is the call with keywords."""
 
-    # The solution and problem data ride on a saved empty tensor, as the implicit solve's
-    # factorization does (see solver.linear._BlockSolve): freed with the saved tensors under
-    # checkpointing, recomputed for backward.
     @staticmethod
     def forward(ctx, x_tilde, values, h, w_diag, structure, mode, max_iterations):  # type: ignore[override]
         indptr, indices, shape = structure
         G = sp.csr_matrix((values.detach().cpu().numpy(), indices, indptr), shape=shape)
         problem = (x_tilde.detach().cpu().numpy(), w_diag.detach().cpu().numpy(), G, h.detach().cpu().numpy())
         sol = solve_sparse_zone_qp(*problem, max_iterations=max_iterations)
-        carrier = torch.empty(0)
-        carrier.qp = (sol, problem)
-        ctx.save_for_backward(carrier)
-        ctx.mode = mode
+        save_zone_solution(ctx, sol, problem, mode)
         return torch.as_tensor(sol.z, dtype=x_tilde.dtype, device=x_tilde.device)
 
     # The adjoint is derived above qp.qp_backward_qr; the sparse modes split it by components.
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_z):  # type: ignore[override]
-        (carrier,) = ctx.saved_tensors
-        sol, problem = carrier.qp
-        grad = grad_z.detach().cpu().numpy()
-        record_backward(RecordedBackward(sol=sol, problem=problem, grad_z=grad.copy()))
-        grads = ADJOINTS[ctx.mode](sol, *problem, grad)
+        grads = zone_gradients(ctx, grad_z)
         like = dict(dtype=grad_z.dtype, device=grad_z.device)
         return (
             torch.as_tensor(grads.x_tilde, **like),
