@@ -72,6 +72,7 @@ def _build_parser() -> argparse.ArgumentParser:
     benchmarks = bench.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
     _add_bench_physics(benchmarks)
     _add_bench_collisions(benchmarks)
+    _add_bench_memory(benchmarks)
     return parser
 
 
@@ -414,6 +415,40 @@ def _run_bench_collisions(args: argparse.Namespace) -> int:
         threads=args.threads, json_path=args.json, command=args.command_line,
     )
     print(format_collision_table(result))
+    print(f"wrote {args.json}")
+    return 0
+
+
+# ----------------------------------------------------------------------------- bench memory
+def _add_bench_memory(benchmarks: argparse._SubParsersAction) -> None:
+    parser = benchmarks.add_parser(
+        "memory",
+        help="heap memory of recorded rollouts with and without checkpointing (wind scene)",
+        description="Measure the heap held by recorded 'wind' rollouts and their peak through "
+        "backward, for T steps and checkpoint_every=K; print a table and write JSON.",
+    )
+    parser.add_argument(
+        "--cases", nargs="+", default=["100:-", "100:10", "100:20", "400:10", "400:20", "700:10", "700:20"],
+        help="T:K pairs, K '-' for no checkpointing (default: 100:- 100:10 100:20 400:10 400:20 700:10 700:20)",
+    )
+    parser.add_argument("--json", type=Path, default=Path("results/bench_memory.json"), help="result file")
+    parser.set_defaults(run=_run_bench_memory)
+
+
+def _run_bench_memory(args: argparse.Namespace) -> int:
+    from clothgrad.benchmarks.memory import HEAP_COUNTED, format_memory_table, run_memory_benchmark
+
+    if not HEAP_COUNTED:
+        raise _InputError("bench memory needs glibc's mallinfo2 (Linux, glibc >= 2.33) to count heap bytes")
+    cases = []
+    for text in args.cases:
+        steps, _, every = text.partition(":")
+        try:
+            cases.append((_positive_int(steps), None if every in ("", "-") else _positive_int(every)))
+        except argparse.ArgumentTypeError as error:
+            raise _InputError(f"--cases {text!r}: {error}") from None
+    result = run_memory_benchmark(cases, json_path=args.json, command=args.command_line)
+    print(format_memory_table(result))
     print(f"wrote {args.json}")
     return 0
 

@@ -2,83 +2,27 @@
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
-import gc
-
 import pytest
 import torch
 
 import clothgrad as cg
-import clothgrad.simulator as simulator_module
+from clothgrad.benchmarks.memory import HEAP_COUNTED, rollout_memory
 
 from conftest import hanging_sheet
 
 
-class _MallInfo2(ctypes.Structure):
-    _fields_ = [(name, ctypes.c_size_t) for name in (
-        "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost",
-    )]
-
-
-def _heap_counter():
-    """Bytes the C heap has handed out and not got back (glibc ``mallinfo2``: small blocks plus
-    mmapped ones). Torch's CPU tensors, NumPy arrays and the sparse factorizations all live
-    there; unlike the resident set size it does not count memory freed but kept by the process."""
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c"))
-        mallinfo2 = libc.mallinfo2
-    except (OSError, AttributeError, TypeError):
-        return None
-    mallinfo2.restype = _MallInfo2
-
-    def in_use() -> int:
-        info = mallinfo2()
-        return info.uordblks + info.hblkhd
-
-    return in_use
-
-
-heap_in_use = _heap_counter()
-
-
-def peak_heap_of_rollout(sim: cg.Simulator, steps: int, checkpoint_every: int | None, monkeypatch) -> int:
-    """Largest heap growth [bytes] over a rollout and its backward, sampled after every step
-    (recomputed ones included) and after backward."""
-    gc.collect()
-    base = heap_in_use()
-    peak = [0]
-    step = simulator_module.Simulator._step
-
-    def sampled(self, *args, **kwargs):
-        result = step(self, *args, **kwargs)
-        peak[0] = max(peak[0], heap_in_use() - base)
-        return result
-
-    monkeypatch.setattr(simulator_module.Simulator, "_step", sampled)
-    params = sim.params
-    params.density.requires_grad_(True)
-    xs = sim.rollout(steps, params=params, checkpoint_every=checkpoint_every)
-    peak[0] = max(peak[0], heap_in_use() - base)
-    xs[-1].square().sum().backward()
-    peak[0] = max(peak[0], heap_in_use() - base)
-    monkeypatch.undo()
-    assert params.density.grad is not None and bool(torch.isfinite(params.density.grad))
-    return peak[0]
-
-
-@pytest.mark.skipif(heap_in_use is None, reason="needs glibc's mallinfo2 to count heap bytes")
-def test_checkpointed_memory_grows_with_the_segments_not_the_steps(monkeypatch):
+@pytest.mark.skipif(not HEAP_COUNTED, reason="needs glibc's mallinfo2 to count heap bytes")
+def test_checkpointed_memory_grows_with_the_segments_not_the_steps():
     """``checkpoint_every=K`` keeps T / K states and one segment's graph: a 400-step rollout
     checkpointed every 10 steps peaks below a 100-step rollout without checkpointing (which
     keeps every step's graph), and further steps at the same K add little."""
     sim = cg.Simulator(hanging_sheet(3))
     # kernels loaded, solver analysed, its factor pool filled: not part of the measurement
-    peak_heap_of_rollout(sim, 20, None, monkeypatch)
-    peak_heap_of_rollout(sim, 20, 10, monkeypatch)
-    plain_100 = peak_heap_of_rollout(sim, 100, None, monkeypatch)
-    checkpointed_100 = peak_heap_of_rollout(sim, 100, 10, monkeypatch)
-    checkpointed_400 = peak_heap_of_rollout(sim, 400, 10, monkeypatch)
+    rollout_memory(sim, 20, None)
+    rollout_memory(sim, 20, 10)
+    plain_100, checkpointed_100, checkpointed_400 = (
+        rollout_memory(sim, steps, every)["peak_bytes"] for steps, every in ((100, None), (100, 10), (400, 10))
+    )
     assert checkpointed_400 < 0.5 * plain_100, (checkpointed_400, plain_100)
     # what each further step keeps (its statistics, every 10th state) is a tenth of what a
     # recorded step keeps, or less
