@@ -21,6 +21,7 @@ the numeric factorization (25.6 vs 25.8 ms): the supernodes of a cloth mesh are 
 
 from __future__ import annotations
 
+import collections
 import time
 import weakref
 from dataclasses import dataclass
@@ -35,7 +36,7 @@ from clothgrad.model import BlockPattern
 from clothgrad.solver.cholesky import CholeskyPattern, cholesky_solve
 from clothgrad.solver.patterns import block_keys
 
-SolveMethod = Literal["auto", "cholesky", "lu"]
+SolveMethod = Literal["auto", "lu"]
 
 _SYMMETRY_TOLERANCE = 1e-12
 """Largest ``|A_ij − A_ji|`` relative to ``max |A|`` for the Cholesky path (assembled matrices
@@ -48,6 +49,7 @@ _FILL_ESTIMATE = 8.0
 """Assumed ratio of nonzeros in the Cholesky factor to nonzeros in the lower triangle of A (about
 8.4 on the 64 × 64 sheet, 3.6 on the wind mesh), for sizing the pool without reading a factor."""
 
+_REPORTS_KEPT = 8
 _ANALYSES_KEPT = 3
 """Analyses kept per solver (most recently used): the static pattern, the contact pattern, and
 one more for a step that alternates between them."""
@@ -100,22 +102,22 @@ class LinearSolver:
 
     Args:
         method: ``"auto"`` (Cholesky, SuperLU where the matrix is not symmetric positive
-            definite), ``"cholesky"`` (the same; for symmetry with ``"lu"``) or ``"lu"`` (SuperLU
-            always, the reference).
+            definite) or ``"lu"`` (SuperLU always, the reference).
 
     Attributes:
         last_report: The ``SolveReport`` of the latest factorization (``None`` before any).
         reports: The reports since the last ``step_record`` (a step may factorize twice: the
-            ``arcsim`` dialect's friction bound reads the normal forces off a first solve).
+            ``arcsim`` dialect's friction bound reads the normal forces off a first solve; the
+            latest ``_REPORTS_KEPT`` when nobody reads them).
     """
 
     def __init__(self, *, method: SolveMethod = "auto"):
-        if method not in ("auto", "cholesky", "lu"):
-            raise ValueError(f"method must be 'auto', 'cholesky' or 'lu', got {method!r}")
+        if method not in ("auto", "lu"):
+            raise ValueError(f"method must be 'auto' or 'lu', got {method!r}")
         self.method = method
         self._analyses: dict[int, _Analysis] = {}
         self.last_report: SolveReport | None = None
-        self.reports: list[SolveReport] = []
+        self.reports: collections.deque[SolveReport] = collections.deque(maxlen=_REPORTS_KEPT)
 
     def factorize(self, pattern: BlockPattern, blocks: np.ndarray) -> Factorization:
         """Factorize the matrix with ``blocks`` [B, 3, 3] (float64) on ``pattern``."""
@@ -131,7 +133,8 @@ class LinearSolver:
         """The ``reports`` since the last call as one step's statistics (then cleared):
         ``linear_solver`` (``"cholesky"``, or ``"lu (<reason>)"`` if any factorization fell back),
         and the summed ``analysis_seconds``, ``factorization_seconds`` and ``solve_seconds``."""
-        reports, self.reports = self.reports, []
+        reports = list(self.reports)
+        self.reports.clear()
         fallback = next((r for r in reports if r.method == "lu"), None)
         return {
             "linear_solver": "cholesky" if fallback is None else f"lu ({fallback.reason})",
