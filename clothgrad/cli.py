@@ -66,12 +66,14 @@ def _build_parser() -> argparse.ArgumentParser:
     experiment = commands.add_parser("experiment", help="run one of the paper's experiments")
     experiments = experiment.add_subparsers(dest="experiment", required=True, metavar="EXPERIMENT")
     _add_experiment_ablation(experiments)
+    _add_experiment_control(experiments)
     _add_experiment_fidelity(experiments)
     _add_experiment_material(experiments)
     bench = commands.add_parser("bench", help="run a benchmark")
     benchmarks = bench.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
     _add_bench_physics(benchmarks)
     _add_bench_collisions(benchmarks)
+    _add_bench_memory(benchmarks)
     return parser
 
 
@@ -260,6 +262,51 @@ def _run_experiment_ablation(args: argparse.Namespace) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------ experiment control
+def _add_experiment_control(experiments: argparse._SubParsersAction) -> None:
+    parser = experiments.add_parser(
+        "control",
+        help="motion control, paper Table 3 (drop the cloth into the basket)",
+        description="Basket scene: corner forces by gradient descent through the simulator (ours), an FC "
+        "policy trained through it (ours_fc), the point-mass baseline and PPO (stable-baselines3); print "
+        "the table beside the paper's, write JSON, a plot of error against samples and an MP4 of the best rollout.",
+    )
+    parser.add_argument(
+        "--methods", nargs="+", choices=["ours", "ours_fc", "point_mass", "ppo"], default=None,
+        help="methods to run (default: all four)",
+    )
+    parser.add_argument(
+        "--budget", type=_positive_int, default=None,
+        help="samples for every selected method: rollouts for ours / ours_fc, environment steps for ppo "
+        "(default: 50 / 100 / 10000; --quick: 2 / 2 / 20)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the FC policy and PPO (default: 0)")
+    parser.add_argument("--quick", action="store_true", help="a seconds-long run: 0.6 s horizon, tiny budgets")
+    parser.add_argument("--json", type=Path, default=Path("results/control.json"), help="result file")
+    parser.add_argument("--plots", type=Path, default=None, help="folder of the plot, named as the JSON with .png (default: the JSON's)")
+    parser.add_argument("--video", type=Path, default=None, help="folder of the MP4 (default: the JSON's)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.set_defaults(run=_run_experiment_control)
+
+
+def _run_experiment_control(args: argparse.Namespace) -> int:
+    from clothgrad.experiments.control import METHODS, QUICK_BUDGETS, QUICK_SETTINGS, TaskSettings, format_table, run_control
+
+    methods = tuple(args.methods or METHODS)
+    budgets = dict(QUICK_BUDGETS) if args.quick else {}
+    if args.budget is not None:
+        budgets.update({method: args.budget for method in methods})
+    plot = (args.plots or args.json.parent) / args.json.with_suffix(".png").name
+    result = run_control(
+        methods, settings=QUICK_SETTINGS if args.quick else TaskSettings(), budgets=budgets, seed=args.seed,
+        json_path=args.json, plot_path=plot, video_dir=args.video or args.json.parent,
+        command=args.command_line, progress=not args.no_progress,
+    )
+    print(format_table(result))
+    print(f"wrote {args.json}, {plot}" + (f" and {result['video']}" if "video" in result else ""))
+    return 0
+
+
 # ---------------------------------------------------------------------- experiment fidelity
 def _add_experiment_fidelity(experiments: argparse._SubParsersAction) -> None:
     parser = experiments.add_parser(
@@ -376,6 +423,7 @@ def _add_bench_physics(benchmarks: argparse._SubParsersAction) -> None:
         "--json", type=Path, default=Path("results/bench_physics.json"), help="result file"
     )
     parser.add_argument("--float32", action="store_true", help="benchmark float32")
+    _add_threads(parser)
     parser.set_defaults(run=_run_bench_physics)
 
 
@@ -388,6 +436,7 @@ def _run_bench_physics(args: argparse.Namespace) -> int:
         tuple(args.resolutions),
         steps=args.steps,
         dtype=torch.float32 if args.float32 else torch.float64,
+        threads=args.threads,
         json_path=args.json,
         command=args.command_line,
     )
@@ -409,9 +458,12 @@ def _add_bench_collisions(benchmarks: argparse._SubParsersAction) -> None:
         help="pyramid resolutions (default: 16 32)",
     )
     parser.add_argument("--steps", type=_positive_int, default=3, help="steps per resolution")
+    parser.add_argument("--dialect", choices=("arcsim", "diffsim"), default="arcsim", help="scene dialect")
+    parser.add_argument("--backward", action="store_true", help="also time the backward of a recorded rollout")
     parser.add_argument(
         "--json", type=Path, default=Path("results/bench_collisions.json"), help="result file"
     )
+    _add_threads(parser)
     parser.set_defaults(run=_run_bench_collisions)
 
 
@@ -419,11 +471,53 @@ def _run_bench_collisions(args: argparse.Namespace) -> int:
     from clothgrad.benchmarks import format_collision_table, run_collision_benchmark
 
     result = run_collision_benchmark(
-        tuple(args.resolutions), steps=args.steps, json_path=args.json, command=args.command_line
+        tuple(args.resolutions), steps=args.steps, dialect=args.dialect, backward=args.backward,
+        threads=args.threads, json_path=args.json, command=args.command_line,
     )
     print(format_collision_table(result))
     print(f"wrote {args.json}")
     return 0
+
+
+# ----------------------------------------------------------------------------- bench memory
+def _add_bench_memory(benchmarks: argparse._SubParsersAction) -> None:
+    parser = benchmarks.add_parser(
+        "memory",
+        help="heap memory of recorded rollouts with and without checkpointing (wind scene)",
+        description="Measure the heap held by recorded 'wind' rollouts and their peak through "
+        "backward, for T steps and checkpoint_every=K; print a table and write JSON.",
+    )
+    parser.add_argument(
+        "--cases", nargs="+", default=["100:-", "100:10", "100:20", "400:10", "400:20", "700:10", "700:20"],
+        help="T:K pairs, K '-' for no checkpointing (default: 100:- 100:10 100:20 400:10 400:20 700:10 700:20)",
+    )
+    parser.add_argument("--json", type=Path, default=Path("results/bench_memory.json"), help="result file")
+    parser.set_defaults(run=_run_bench_memory)
+
+
+def _run_bench_memory(args: argparse.Namespace) -> int:
+    from clothgrad.benchmarks.memory import HEAP_COUNTED, format_memory_table, run_memory_benchmark
+
+    if not HEAP_COUNTED:
+        raise _InputError("bench memory needs glibc's mallinfo2 (Linux, glibc >= 2.33) to count heap bytes")
+    cases = []
+    for text in args.cases:
+        steps, _, every = text.partition(":")
+        try:
+            cases.append((_positive_int(steps), None if every in ("", "-") else _positive_int(every)))
+        except argparse.ArgumentTypeError as error:
+            raise _InputError(f"--cases {text!r}: {error}") from None
+    result = run_memory_benchmark(cases, json_path=args.json, command=args.command_line)
+    print(format_memory_table(result))
+    print(f"wrote {args.json}")
+    return 0
+
+
+def _add_threads(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--threads", type=_positive_int, default=None,
+        help="threads for torch and the BLAS libraries (default: as set, e.g. by OMP_NUM_THREADS)",
+    )
 
 
 def _positive_int(text: str) -> int:

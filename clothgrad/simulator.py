@@ -9,6 +9,7 @@ import warnings
 from typing import Callable, Literal, Union
 
 import torch
+from torch.autograd.function import once_differentiable
 from torch.utils.checkpoint import checkpoint
 
 from clothgrad.collision.closest_per_side import select_closest_per_side
@@ -16,10 +17,12 @@ from clothgrad.collision.detect import ImpactDetector
 from clothgrad.collision.intersection import edge_face_crossings
 from clothgrad.errors import SimulationError
 from clothgrad.forces.repulsion import ContactPairs
-from clothgrad.response.impact_zones import ResponseSettings, resolve_impacts
+from clothgrad.response.impact_zones import CollisionFallbackWarning, ResponseSettings, resolve_impacts
 from clothgrad.model import Model
 from clothgrad.scene.spec import Scene
 from clothgrad.solver.implicit_euler import StepInputs, implicit_euler_step
+from clothgrad.solver.linear import LinearSolver
+from clothgrad.solver.patterns import GrowingPattern
 from clothgrad.solver.project_outside import project_outside
 from clothgrad.state import PARAM_SHAPES, Params, State
 from clothgrad.validation import check_geometry, check_tensor
@@ -89,6 +92,8 @@ class Simulator:
         self.collision_backward = collision_backward
         self.contact_gradients = contact_gradients
         self.model = Model(scene, dtype=dtype, device=self.device)
+        self._linear_solver = LinearSolver()
+        self._contact_pattern = GrowingPattern(self.model.pattern)
         self.collisions_enabled = "collision" not in scene.disable
         self._detector = ImpactDetector(self.model.primitives) if self.collisions_enabled else None
         self._response = ResponseSettings(
@@ -97,6 +102,7 @@ class Simulator:
             time_gradient=contact_gradients == "full",
         )
         self._stats: dict[int, dict] = {}
+        self._fallback_warned = False
         self._last_close_pairs = 0
         self._check_geometry(f"scene {scene.name}: the initial positions", self.model.initial_x)
         if self._detector is not None:
@@ -254,8 +260,10 @@ class Simulator:
         _check_autograd_mode(state, params, forces, handle_targets, obstacle_vertices)
         if not isinstance(num_steps, int) or num_steps < 0:
             raise ValueError(f"num_steps must be a non-negative int, got {num_steps!r}")
-        if checkpoint_every is not None and (not isinstance(checkpoint_every, int) or checkpoint_every < 1):
-            raise ValueError(f"checkpoint_every must be a positive int, got {checkpoint_every!r}")
+        if checkpoint_every is not None and (
+            isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int) or checkpoint_every < 1
+        ):
+            raise ValueError(f"checkpoint_every must be a positive int (steps per segment) or None, got {checkpoint_every!r}")
         params = self._checked_params(params)
         state = self.initial_state() if state is None else state
         self._check_state(state)
@@ -273,18 +281,26 @@ class Simulator:
             )
 
         self._stats = {}
+        self._fallback_warned = False
         positions = [state.x]
         segment = checkpoint_every or num_steps
         done = 0
         while done < num_steps:
             count = min(segment, num_steps - done)
-            run = _Segment(self, done, count, forces, handle_targets, obstacle_vertices, state.step)
+            run = _Segment(
+                self, done, count, forces, handle_targets, obstacle_vertices, state.step,
+                recomputed=checkpoint_every is not None,
+            )
+            inputs = run.inputs(state.x, state.v, state.geometry_x, params)
             if checkpoint_every is None:
-                xs, v, geometry_x = run(state.x, state.v, state.geometry_x, *params.tensors())
+                xs, v, geometry_x = run(*inputs)
+            elif run.explicit:
+                xs, v, geometry_x = _CheckpointedSegment.apply(run, *inputs)
             else:
-                xs, v, geometry_x = checkpoint(
-                    run, state.x, state.v, state.geometry_x, *params.tensors(), use_reentrant=False
-                )
+                # a callable schedule may use tensors that are no input (a policy's weights):
+                # torch's non-reentrant checkpointing finds them, at the price of keeping the
+                # segment's graph nodes (not their saved tensors) until backward
+                xs, v, geometry_x = checkpoint(run, *inputs, use_reentrant=False)
             positions.extend(xs.unbind(0))
             state = State(x=xs[-1], v=v, step=state.step + count, geometry_x=geometry_x)
             done += count
@@ -293,8 +309,10 @@ class Simulator:
     # ------------------------------------------------------------------------------ internals
     def _step(
         self, state: State, params: Params, forces: torch.Tensor | None, handle_targets: torch.Tensor | None,
-        obstacle_vertices: torch.Tensor | None = None,
+        obstacle_vertices: torch.Tensor | None = None, *, recomputed: bool = False,
     ) -> State:
+        # a step that checkpointing recomputes in backward must repeat its forward exactly: its
+        # contact pattern is then its own (static + its blocks), not the one kept between steps
         n = state.step
         if forces is not None:
             check_tensor("forces", forces, (self.num_vertices, 3), dtype=self.dtype, device=self.device)
@@ -316,12 +334,15 @@ class Simulator:
             dt=self.dt,
             forces=forces,
             handle_targets=handle_targets,
-            handle_weights=self.model.handle_weights(n * self.dt),
+            # the original evaluates handles at the end of the step, as their targets
+            handle_weights=self.model.handle_weights((n + 1) * self.dt),
             contacts=contacts,
             obstacle_positions=obstacle_start,
             obstacle_velocities=obstacle_velocity,
             contact_gradients=self.contact_gradients == "full",
             geometry_x=geometry_x,
+            linear_solver=self._linear_solver,
+            contact_pattern=None if recomputed else self._contact_pattern,
         )
         clock = time.perf_counter()
         try:
@@ -337,10 +358,10 @@ class Simulator:
                 self.scene.magic.projection_thickness, self.num_vertices,
             )
             start, x = state.x + shift, x + shift
-        record = {"physics_seconds": time.perf_counter() - clock}
+        record = {"physics_seconds": time.perf_counter() - clock, **self._linear_solver.step_record()}
         self._check_blow_up(n, x, v)
         # the original refreshes its cached geometry after the solve, and again after a
-        # collision response that moved something
+        # collision response that found impacts
         geometry_next = start
         if self._detector is not None:
             x, v, moved = self._respond(state, start, x, v, params, obstacle_start, obstacle_end, record)
@@ -416,9 +437,19 @@ class Simulator:
         )
         record.update(
             impacts=stats.impacts, zones=stats.zones, zone_iterations=stats.zone_iterations,
-            qp_sizes=stats.qp_sizes, rigid_zones=stats.rigid_zones, proximity_pairs=self._last_close_pairs,
+            qp_sizes=stats.qp_sizes, qp_solvers=stats.qp_solvers, rigid_zones=stats.rigid_zones,
+            fallbacks=stats.fallbacks, proximity_pairs=self._last_close_pairs,
             detection_seconds=stats.detection_seconds, qp_seconds=stats.qp_seconds,
         )
+        if stats.fallbacks and not self._fallback_warned:
+            self._fallback_warned = True
+            warnings.warn(
+                f"step {state.step}: the collision response used a fallback ({'; '.join(stats.fallbacks)}); "
+                "such zones do not move as the QP would move them (sim.stats()['fallbacks'] lists every use; "
+                "this warning is given once per rollout)",
+                CollisionFallbackWarning,
+                stacklevel=4,
+            )
         if stats.impacts == 0:
             return x_tilde, v, False
         return x, (x - start) / self.dt, True
@@ -431,11 +462,20 @@ class Simulator:
         Returns:
             Lists with one entry per step: ``impacts`` (impacts resolved), ``zones``,
             ``zone_iterations``, ``qp_sizes`` ((n, m) of each zone QP solved; a zone whose impacts
-            did not change since the previous pass keeps its solution), ``rigid_zones``
-            (distinct cloth vertices moved rigidly, for zones whose QP is too large or infeasible,
-            or frozen at their start positions, for zones that did not settle), ``proximity_pairs`` (pairs within the repulsion
-            thickness at the start of the step), and wall times [s]: ``physics_seconds`` (implicit step),
-            ``detection_seconds`` (broad + narrow phase), ``qp_seconds`` (zone QPs).
+            did not change since the previous pass keeps its solution), ``qp_solvers`` (``"dense"``
+            or ``"sparse"`` for each of them: zones with more than ``DENSE_QP_ENTRIES`` entries in
+            ``G`` are solved by the sparse interior-point method), ``rigid_zones`` (distinct cloth
+            vertices moved rigidly, for zones whose constraints are infeasible, or frozen at their
+            start positions, for zones that did not settle), ``fallbacks`` (each use of those
+            fallbacks in words; a ``CollisionFallbackWarning`` is given at the first use in a
+            rollout), ``proximity_pairs`` (pairs within the repulsion thickness at the start of
+            the step), ``linear_solver`` (how the implicit matrix was
+            factorized: ``"cholesky"``, CHOLMOD's supernodal Cholesky, or ``"lu (<reason>)"``,
+            SuperLU where the matrix is not symmetric positive definite), and wall times [s]:
+            ``physics_seconds`` (implicit step: assembly, factorization and solve),
+            ``analysis_seconds`` (symbolic analysis of a new block pattern, 0 when reused),
+            ``factorization_seconds`` (numeric factorization), ``solve_seconds`` (triangular
+            solves), ``detection_seconds`` (broad + narrow phase), ``qp_seconds`` (zone QPs).
         """
         steps = sorted(self._stats)
         return {key: [copy.copy(self._stats[n].get(key, _NO_COLLISIONS.get(key))) for n in steps] for key in _STAT_KEYS}
@@ -554,45 +594,108 @@ class _FirstOrderOnly(torch.autograd.Function):
         return grads
 
 
-_STAT_KEYS = ("impacts", "zones", "zone_iterations", "qp_sizes", "rigid_zones", "proximity_pairs",
-              "physics_seconds", "detection_seconds", "qp_seconds")
+_STAT_KEYS = ("impacts", "zones", "zone_iterations", "qp_sizes", "qp_solvers", "rigid_zones", "fallbacks", "proximity_pairs",
+              "linear_solver", "physics_seconds", "analysis_seconds", "factorization_seconds", "solve_seconds",
+              "detection_seconds", "qp_seconds")
 # what a step records for the collision keys when the scene has collisions disabled
-_NO_COLLISIONS = {"impacts": 0, "zones": 0, "zone_iterations": 0, "qp_sizes": [], "rigid_zones": 0,
-                  "proximity_pairs": 0, "detection_seconds": 0.0, "qp_seconds": 0.0}
+_NO_COLLISIONS = {"impacts": 0, "zones": 0, "zone_iterations": 0, "qp_sizes": [], "qp_solvers": [], "rigid_zones": 0,
+                  "fallbacks": [], "proximity_pairs": 0, "detection_seconds": 0.0, "qp_seconds": 0.0}
 
 
 class _Segment:
     """A run of consecutive steps as a function of tensors (what checkpointing recomputes).
 
-    ``offset`` indexes the rollout's schedules (forces, targets); ``start`` is the absolute step
-    count of the segment's first state.
+    ``offset`` indexes the rollout's schedules (forces, targets, obstacles); ``start`` is the
+    absolute step count of the segment's first state; ``recomputed``: checkpointing runs it again
+    in backward. Tensor schedules enter as this segment's slices, explicit inputs
+    (``inputs``), so that checkpointing differentiates them; callables are called.
     """
 
     def __init__(
         self, sim: Simulator, offset: int, count: int, forces: ForceSchedule, targets: TargetSchedule,
-        obstacles: ObstacleSchedule, start: int,
+        obstacles: ObstacleSchedule, start: int, *, recomputed: bool,
     ):
-        self.sim, self.offset, self.count = sim, offset, count
-        self.forces, self.targets, self.obstacles, self.start = forces, targets, obstacles, start
+        self.sim, self.offset, self.count, self.start = sim, offset, count, start
+        self.schedules = (forces, targets, obstacles)
+        self.recomputed = recomputed
+        # obstacles: positions at the segment's steps and at its end
+        self._slices = tuple(
+            schedule[offset : offset + count + extra]
+            for schedule, extra in zip(self.schedules, (0, 0, 1))
+            if isinstance(schedule, torch.Tensor)
+        )
 
-    def __call__(self, x: torch.Tensor, v: torch.Tensor, geometry_x: torch.Tensor | None, *param_tensors: torch.Tensor):
-        params = Params.from_tensors(param_tensors)
+    @property
+    def explicit(self) -> bool:
+        """Whether every tensor the segment depends on is one of its ``inputs`` (no callable)."""
+        return not any(callable(schedule) for schedule in self.schedules)
+
+    def inputs(
+        self, x: torch.Tensor, v: torch.Tensor, geometry_x: torch.Tensor | None, params: Params
+    ) -> tuple[torch.Tensor | None, ...]:
+        """The segment's inputs: start state (``geometry_x`` may be ``None``), parameters,
+        slices of tensor schedules."""
+        return (x, v, geometry_x, *params.tensors(), *self._slices)
+
+    def __call__(self, x: torch.Tensor, v: torch.Tensor, geometry_x: torch.Tensor | None, *tensors: torch.Tensor):
+        count = len(dataclasses.fields(Params))
+        params = Params.from_tensors(tensors[:count])
+        slices = iter(tensors[count:])
+        forces, targets, obstacles = (next(slices) if isinstance(s, torch.Tensor) else s for s in self.schedules)
         state = State(x=x, v=v, step=self.start, geometry_x=geometry_x)
         xs = []
         for k in range(self.offset, self.offset + self.count):
-            if callable(self.forces):
-                f = self.forces(k, state)
+            local = k - self.offset
+            if callable(forces):
+                f = forces(k, state)
             else:
-                f = None if self.forces is None else self.forces[k]
-            if callable(self.targets):
-                t = self.targets(k)
+                f = None if forces is None else forces[local]
+            if callable(targets):
+                t = targets(k)
             else:
-                t = None if self.targets is None else self.targets[k]
-            if callable(self.obstacles):
-                o = torch.stack([self.obstacles(k), self.obstacles(k + 1)])
+                t = None if targets is None else targets[local]
+            if callable(obstacles):
+                o = torch.stack([obstacles(k), obstacles(k + 1)])
                 self.sim._check_obstacles(o, 1)
             else:
-                o = None if self.obstacles is None else self.obstacles[k : k + 2]
-            state = self.sim._step(state, params, f, t, o)
+                o = None if obstacles is None else obstacles[local : local + 2]
+            state = self.sim._step(state, params, f, t, o, recomputed=self.recomputed)
             xs.append(state.x)
         return torch.stack(xs), state.v, state.geometry_x
+
+
+class _CheckpointedSegment(torch.autograd.Function):
+    """A segment run without recording; its backward runs it again with recording and
+    differentiates that (checkpointing that keeps nothing but the segment's inputs).
+
+    ``_CheckpointedSegment.apply(segment, *segment.inputs(...))`` for an ``explicit`` segment.
+    """
+
+    @staticmethod
+    def forward(ctx, segment, *inputs):  # type: ignore[override]
+        ctx.segment = segment
+        ctx.save_for_backward(*inputs)
+        return segment(*inputs)
+
+    # The segment is a function y = S(u) of its inputs u; backward recomputes it with recording
+    # (the same forward: steps with contacts use patterns of their own, see Simulator._step)
+    # and returns ∂L/∂u = (∂S/∂u)ᵀ ∂L/∂y by reverse-mode through the recorded steps.
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, *grad_outputs):  # type: ignore[override]
+        inputs = [None if t is None else t.detach().requires_grad_(t.requires_grad) for t in ctx.saved_tensors]
+        with torch.enable_grad():
+            outputs = ctx.segment(*inputs)
+        wanted = [i for i, t in enumerate(inputs) if t is not None and t.requires_grad]
+        pairs = [
+            (y, g if g is not None else torch.zeros_like(y))
+            for y, g in zip(outputs, grad_outputs)
+            if isinstance(y, torch.Tensor) and y.requires_grad
+        ]
+        grads = [None] * len(inputs)
+        if wanted and pairs:
+            recorded, seeds = zip(*pairs)
+            found = torch.autograd.grad(recorded, [inputs[i] for i in wanted], seeds, allow_unused=True)
+            for i, grad in zip(wanted, found):
+                grads[i] = grad
+        return (None, *grads)

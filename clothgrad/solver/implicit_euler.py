@@ -9,7 +9,7 @@ linear solve carry their own exact adjoints.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -23,7 +23,8 @@ from clothgrad.forces.stretching import stretching_forces
 from clothgrad.forces.wind import wind_forces
 from clothgrad.model import Model
 from clothgrad.solver.blocks import block_matvec
-from clothgrad.solver.linear import block_solve
+from clothgrad.solver.linear import LinearSolver, block_solve
+from clothgrad.solver.patterns import GrowingPattern
 from clothgrad.state import Params
 
 
@@ -44,6 +45,10 @@ class StepInputs:
         geometry_x: Positions [m], [V, 3], whose face normals the wind and whose dihedral
             angles the bending lookup read when the scene caches world-space geometry (the
             ``diffsim`` dialect; ``State.geometry_x``); ``None``: the current positions.
+        linear_solver: Factorizes the implicit matrix (keeps its symbolic analyses between
+            steps; its ``reports`` describe the step's factorizations).
+        contact_pattern: The block pattern grown by contacts, kept between steps (``None``: one
+            of the step's own, static pattern plus its contact blocks).
     """
 
     dt: float
@@ -55,6 +60,8 @@ class StepInputs:
     obstacle_velocities: torch.Tensor | None = None
     contact_gradients: bool = True
     geometry_x: torch.Tensor | None = None
+    linear_solver: LinearSolver = field(default_factory=LinearSolver)
+    contact_pattern: GrowingPattern | None = None
 
 
 def implicit_euler_step(
@@ -116,27 +123,36 @@ def implicit_euler_step(
                 # larger (the implicit solve lets the cloth come to rest in the layer instead).
                 # The normal forces are read off the step without friction (friction is
                 # tangential: on a flat contact it leaves them unchanged).
-                v_frictionless = v + block_solve(matrix, h * (force + h * jx_v), pattern)
+                v_frictionless = v + block_solve(matrix, h * (force + h * jx_v), pattern, inputs.linear_solver)
                 normal_force = contact.step_normal_force(v_frictionless, h)
             else:
                 normal_force = contact.repulsion.magnitude
             force, matrix = contact.add_friction(force, matrix, normal_force, h)
     rhs = h * (force + h * jx_v)
-    dv = block_solve(matrix, rhs, pattern)
+    dv = block_solve(matrix, rhs, pattern, inputs.linear_solver)
     v_next = v + dv
     return x + h * v_next, v_next
 
 
 class _ContactTerms:
     """The contacts' repulsion and friction in the implicit system (the matrix pattern grows by
-    the blocks between cloth vertices of cloth–cloth pairs)."""
+    the blocks between cloth vertices of cloth–cloth pairs).
+
+    A crumpled 64 × 64 cloth has ~100k close pairs whose 1.8M blocks between cloth vertices fall
+    onto ~92k distinct blocks: the pairs' blocks, [P, 4, 4, 3, 3], are summed into the pattern by
+    one ``index_add`` per term over all their slots (those with an obstacle vertex, which has no
+    block, into a block that is dropped), not copied out slot by slot first.
+    """
 
     def __init__(self, model: Model, x: torch.Tensor, v: torch.Tensor, mass: torch.Tensor, inputs: StepInputs):
         scene = model.scene
         contacts = inputs.contacts
-        self.model, self.v, self.detached = model, v, not inputs.contact_gradients
+        self.model, self.detached = model, not inputs.contact_gradients
         positions = torch.cat([x, inputs.obstacle_positions])
         velocities = torch.cat([v, inputs.obstacle_velocities])
+        # ∂f/∂x v runs over obstacle vertices too (they move during the step); only the
+        # repulsion's own value and blocks are detached by the original's cut
+        self.all_velocities = velocities
         inverse_mass = torch.cat([1.0 / mass, mass.new_zeros(model.obstacle_vertex_count)])
         if self.detached:
             positions, velocities, inverse_mass = positions.detach(), velocities.detach(), inverse_mass.detach()
@@ -148,31 +164,39 @@ class _ContactTerms:
         self.free = self.vertices < model.vertex_count
         self.mu = torch.where(self.free.all(1), scene.friction, scene.obstacle_friction).to(x.dtype)
         self.has_friction = bool((self.mu > 0).any())
-        self.both = self.free[:, :, None] & self.free[:, None, :]
-        self.rows = self.vertices[:, :, None].expand(-1, 4, 4)[self.both]
-        self.cols = self.vertices[:, None, :].expand(-1, 4, 4)[self.both]
-        self.extra_index: torch.Tensor | None = None
+        both = self.free[:, :, None] & self.free[:, None, :]
+        keys = self.vertices[:, :, None] * model.vertex_count + self.vertices[:, None, :]
+        patterns = inputs.contact_pattern if inputs.contact_pattern is not None else GrowingPattern(model.pattern)
+        self.pattern, self.static_index, located = patterns.locate(keys[both])
+        self.slots = (
+            torch.full(keys.shape, self.pattern.block_count, dtype=torch.int64, device=x.device)
+            .masked_scatter(both, located)
+            .reshape(-1)
+        )
+
+    def _summed(self, blocks: torch.Tensor, factor: float) -> torch.Tensor:
+        """``factor ×`` the pairs' blocks [P, 4, 4, 3, 3] summed onto the pattern, [B, 3, 3]."""
+        count = self.pattern.block_count
+        summed = blocks.new_zeros(count + 1, 3, 3).index_add(0, self.slots, blocks.reshape(-1, 3, 3), alpha=factor)
+        return summed[:count]
 
     def add_repulsion(self, force, jx_v, matrix, h: float):
         """Force [V, 3], ``∂f/∂x v`` [V, 3] and matrix with the repulsion; the grown pattern."""
         free, verts = self.free, self.vertices
-        force = force.index_add(0, verts[free], self.repulsion.force[free])
-        jx_blocks = self.repulsion.jacobian[self.both]
-        jx_v = jx_v.index_add(0, self.rows, torch.bmm(jx_blocks, self.v[self.cols].unsqueeze(-1)).squeeze(-1))
-        pattern, static_index, self.extra_index = self.model.extended_pattern(self.rows, self.cols)
-        grown = matrix.new_zeros(pattern.block_count, 3, 3).index_add(0, static_index, matrix)
-        grown = grown.index_add(0, self.extra_index, -(h * h) * jx_blocks)
-        return force, jx_v, grown, pattern
+        cloth = free.nonzero(as_tuple=True)
+        force = force.index_add(0, verts[cloth], self.repulsion.force[cloth])
+        coupling = torch.einsum("pklij,plj->pki", self.repulsion.jacobian, self.all_velocities[verts])
+        jx_v = jx_v.index_add(0, verts[cloth], coupling[cloth])
+        grown = self._summed(self.repulsion.jacobian, -(h * h)).index_add(0, self.static_index, matrix)
+        return force, jx_v, grown, self.pattern
 
     def step_normal_force(self, v_next: torch.Tensor, h: float) -> torch.Tensor:
         """The repulsion force each pair exerts over a step ending at velocities ``v_next``
         ([V, 3] m/s), as the linearised system applies it: ``f_n − (∂f_n/∂d)·h n·Σ_k w_k v⁺_k``
-        over the pair's cloth vertices (the matrix has no obstacle blocks), clamped at 0 [N], [P]."""
+        (obstacle vertices at their scripted velocities), clamped at 0 [N], [P]."""
         rep = self.repulsion
-        cloth_velocity = torch.where(
-            self.free[:, :, None], v_next[self.vertices.clamp(max=self.model.vertex_count - 1)], 0.0
-        )
-        approach = torch.einsum("pk,pki,pi->p", rep.weights, cloth_velocity, rep.normal)
+        velocities = torch.cat([v_next, self.all_velocities[self.model.vertex_count:]])
+        approach = torch.einsum("pk,pki,pi->p", rep.weights, velocities[self.vertices], rep.normal)
         force = (rep.magnitude - rep.normal_stiffness * h * approach).clamp(min=0.0)
         return force.detach() if self.detached else force
 
@@ -184,5 +208,4 @@ class _ContactTerms:
             self.velocities, self.vertices, rep.weights, rep.normal, normal_force, self.mu, self.inverse_mass, h
         )
         force = force.index_add(0, self.vertices[self.free], friction_f[self.free])
-        matrix = matrix.index_add(0, self.extra_index, -h * friction_jv[self.both])
-        return force, matrix
+        return force, matrix + self._summed(friction_jv, -h)
