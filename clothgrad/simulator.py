@@ -100,6 +100,7 @@ class Simulator:
             thickness=scene.magic.projection_thickness,
             backward=collision_backward,
             time_gradient=contact_gradients == "full",
+            independent_impacts=scene.independent_impacts,
         )
         self._stats: dict[int, dict] = {}
         self._fallback_warned = False

@@ -39,6 +39,7 @@ import scipy.sparse as sp
 from clothgrad import Simulator, State, load_scene
 from clothgrad.benchmarks.environment import format_columns, library_versions, machine_info, write_json
 from clothgrad.response import ADJOINTS, RecordedBackward, record_backwards
+from clothgrad.response.qp import DENSE_ENTRY_LIMIT
 
 PAPER_TABLE_1 = {
     16: {"kkt_size": "599 ± 76", "kkt_runtime": "0.33 ± 0.13", "qr_size": "66 ± 26", "qr_runtime": "0.013 ± 0.0019", "speedup_size": 8.9, "speedup_runtime": 25},
@@ -87,7 +88,8 @@ def run_ablation(
         command: The command line to record (default: ``sys.argv``).
 
     Returns:
-        ``{"cases": [{resolution, num_qps, kkt: {matrix_size_mean, matrix_size_std,
+        ``{"cases": [{resolution, num_qps, sparse_kkt_qps (QPs whose KKT system was too large to
+        solve densely and was timed with sparse LU), kkt: {matrix_size_mean, matrix_size_std,
         runtime_mean, runtime_std}, qr: {...}, speedup_size, speedup_runtime,
         qp_gradient_difference, rank_deficient_qps, qp_multiplier_split_difference,
         gradient_difference, gradient_max, gradient_median, forward_s,
@@ -141,7 +143,9 @@ def format_table(result: dict[str, Any]) -> str:
              format_columns(paper, _COLUMNS)]
     for case in result["cases"]:
         lines.append(
-            f"{case['resolution']}x{case['resolution']}: {case['impacts']} impacts; forward {case['forward_s']:.2f} s, "
+            f"{case['resolution']}x{case['resolution']}: {case['impacts']} impacts; "
+            f"{case['sparse_kkt_qps']} of {case['num_qps']} QPs too large for the dense KKT baseline (timed with sparse LU); "
+            f"forward {case['forward_s']:.2f} s, "
             f"backward {case['backward_s']:.2f} s (qr) / {case['kkt_backward_s']:.2f} s (kkt); "
             f"per QP the two modes' unique gradients differ by at most {case['qp_gradient_difference']:.1e} (relative); "
             f"{case['rank_deficient_qps']} QPs have dependent active constraints, whose per-row G, h gradients "
@@ -176,9 +180,13 @@ def _run_resolution(
             recorded, impacts = calls, sum(sim.stats()["impacts"])
     kkt_sizes, qr_sizes, kkt_times, qr_times = [], [], [], []
     unique_differences, split_differences = [], []
+    sparse_kkt = 0
     for call in recorded:
-        kkt, kkt_time = _timed(ADJOINTS["kkt"], call, repeats)
+        baseline, dense = _dense_baseline(call)
+        sparse_kkt += not dense
+        kkt, kkt_time = _timed(ADJOINTS["kkt"], baseline, repeats)
         qr, qr_time = _timed(ADJOINTS["qr"], call, repeats)
+        kkt = _on_pattern(kkt, call.problem[2])
         kkt_sizes.append(kkt.system_size)
         qr_sizes.append(qr.system_size)
         kkt_times.append(kkt_time)
@@ -195,6 +203,7 @@ def _run_resolution(
     case = {
         "resolution": resolution,
         "num_qps": len(recorded),
+        "sparse_kkt_qps": sparse_kkt,
         "impacts": impacts,
         "kkt": kkt_summary,
         "qr": qr_summary,
@@ -211,6 +220,29 @@ def _run_resolution(
         "kkt_backward_s": timings["kkt"][1],
     }
     return case, {"kkt_size": kkt_sizes, "kkt_time": kkt_times, "qr_size": qr_sizes, "qr_time": qr_times}
+
+
+def _dense_baseline(call: RecordedBackward) -> tuple[RecordedBackward, bool]:
+    """The call with a dense ``G`` for the paper's baseline (eq. 13 solved densely, as OptNet
+    does) where its (n + m)² matrix fits the dense budget; a zone solved sparsely beyond that
+    keeps its sparse G, whose KKT system is then solved by sparse LU (a stronger baseline)."""
+    x_tilde, w, G, h = call.problem
+    if not sp.issparse(G):
+        return call, True
+    if (G.shape[0] + G.shape[1]) ** 2 > DENSE_ENTRY_LIMIT:
+        return call, False
+    return dataclasses.replace(call, problem=(x_tilde, w, G.toarray(), h)), True
+
+
+def _on_pattern(result, G):
+    """A backward result whose G gradient is read at a sparse ``G``'s nonzeros (so that a dense
+    baseline compares with the sparse QR result)."""
+    if not sp.issparse(G) or sp.issparse(result.G):
+        return result
+    G = G.tocsr()
+    rows = np.repeat(np.arange(G.shape[0]), np.diff(G.indptr))
+    values = np.asarray(result.G)[rows, G.indices]
+    return dataclasses.replace(result, G=sp.csr_matrix((values, G.indices, G.indptr), shape=G.shape))
 
 
 def _timed(backward, call: RecordedBackward, repeats: int):

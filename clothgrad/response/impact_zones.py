@@ -115,6 +115,9 @@ class ResponseSettings:
         time_gradient: Differentiate the impact times (``False``: the original code's cut).
         qp_max_iterations: Cap on each zone QP solver's iterations (``None``: the dense methods'
             ``10 m + 100`` and the sparse method's ``SPARSE_MAX_ITERATIONS``).
+        independent_impacts: Constrain per pass only impacts that share no cloth vertex, the
+            earliest first (the original's ``independent_impacts``); the others are found again
+            on the next pass if the solves have not already separated them.
     """
 
     thickness: float
@@ -122,6 +125,7 @@ class ResponseSettings:
     backward: str = "qr"
     time_gradient: bool = True
     qp_max_iterations: int | None = None
+    independent_impacts: bool = False
 
     @property
     def detection_thickness(self) -> float:
@@ -250,17 +254,38 @@ def _needing_constraints(
 
     Pairs that already touch or intersect at the start of the step are left out: no constraint
     can separate them consistently (an intersection-free start has none; a start accepted with
-    ``initial_intersections="warn"`` keeps its crossings).
+    ``initial_intersections="warn"`` keeps its crossings). With ``independent_impacts`` only a
+    vertex-disjoint subset of the two is returned (and recorded as seen).
     """
     detected = detected.select(~_touching_at_start(detected, start))
     keys = detected.keys()
     fresh = torch.tensor([key not in seen for key in keys], dtype=torch.bool, device=detected.vertices.device)
-    seen.update(keys)
     satisfied = _satisfied(detected, z, obstacle1, settings.thickness)
     new = detected.select(fresh | ~satisfied)
     end = torch.cat([z, obstacle1]).detach()
     crossing = detector.retest(detected.select(~fresh & satisfied), start, end, 0.0)
+    if settings.independent_impacts:
+        both = Impacts.concatenate([new, crossing])
+        keep = torch.zeros(both.count, dtype=torch.bool, device=both.vertices.device)
+        keep[_independent(both, z.shape[0])] = True
+        new, crossing = new.select(keep[: new.count]), crossing.select(keep[new.count:])
+    seen.update(new.keys() + crossing.keys())
     return new, crossing
+
+
+def _independent(impacts: Impacts, vertex_count: int) -> torch.Tensor:
+    """Indices of a set of impacts sharing no cloth vertex, chosen greedily by increasing
+    impact time (ties by order)."""
+    order = torch.argsort(impacts.time, stable=True).tolist()
+    vertices = impacts.vertices.tolist()
+    used: set[int] = set()
+    keep = []
+    for k in order:
+        free = [v for v in vertices[k] if v < vertex_count]
+        if used.isdisjoint(free):
+            keep.append(k)
+            used.update(free)
+    return torch.tensor(sorted(keep), dtype=torch.int64, device=impacts.vertices.device)
 
 
 def _touching_at_start(impacts: Impacts, start: torch.Tensor) -> torch.Tensor:

@@ -263,10 +263,10 @@ def dialect_options(dialect: Dialect) -> dict[str, Any]:
         return {"dialect": dialect, "stretching_lookup": "tabulated", "bending_lookup": "signed",
                 "wind_jacobian": False, "cached_geometry": True,
                 "proximity_selection": "closest_per_side", "project_outside": True,
-                "friction_bound": "start"}
+                "friction_bound": "start", "independent_impacts": False}
     return {"dialect": dialect, "stretching_lookup": "direct", "bending_lookup": "folded",
             "wind_jacobian": True, "cached_geometry": False, "proximity_selection": "all",
-            "project_outside": False, "friction_bound": "step"}
+            "project_outside": False, "friction_bound": "step", "independent_impacts": False}
 
 
 def transform_mesh(mesh: TriMesh, transform: Transform) -> TriMesh:

@@ -195,6 +195,8 @@ class Scene:
             pair whose closest points are interior).
         project_outside: DiffSim: after the implicit solve, vertices closer than the projection
             thickness are moved out along the pair normals (detached) before ``x += h v``.
+        independent_impacts: ARCSim/DiffSim's impact-zone passes: each pass constrains only
+            impacts that share no cloth vertex, the earliest first.
         friction_bound: The normal force that bounds friction (μ times it): ``"step"`` the
             normal force the implicit step applies (``arcsim``), ``"start"`` the repulsion
             force at the start of the step (ARCSim's and DiffSim's code; ``diffsim``).
@@ -221,5 +223,6 @@ class Scene:
     cached_geometry: bool = False
     proximity_selection: ProximitySelection = "all"
     project_outside: bool = False
+    independent_impacts: bool = False
     friction_bound: FrictionBound = "step"
     name: str = "<scene>"

@@ -223,3 +223,33 @@ def test_unresolvable_contact_raises_collision_resolution_error():
     dump = torch.load(error.dump)
     assert set(dump) == {"x0", "x_tilde", "obstacle0", "obstacle1", "mass"}
     torch.testing.assert_close(dump["obstacle1"], end)
+
+
+def test_independent_impacts_keep_a_vertex_disjoint_earliest_set():
+    """The original's per-pass selection: by increasing time, skipping impacts that share a cloth
+    vertex with one already kept (obstacle vertices may be shared)."""
+    from clothgrad.collision.detect import Impacts
+    from clothgrad.response.impact_zones import _independent
+
+    vertices = torch.tensor([[0, 1, 2, 3], [3, 4, 5, 6], [7, 8, 9, 10], [0, 11, 12, 13], [14, 15, 16, 17]])
+    count = vertices.shape[0]
+    impacts = Impacts(
+        vertices=vertices, weights=torch.zeros(count, 4, dtype=torch.float64),
+        normal=torch.zeros(count, 3, dtype=torch.float64), time=torch.tensor([0.5, 0.2, 0.9, 0.1, 0.3]),
+        edge_edge=torch.zeros(count, dtype=torch.bool), pair=torch.zeros(count, 2, dtype=torch.int64),
+    )
+    # vertices >= 14 are obstacle vertices; impact 3 (t 0.1) shadows impact 0, impact 1 (t 0.2) is kept
+    assert _independent(impacts, 14).tolist() == [1, 2, 3, 4]
+
+
+def test_independent_impacts_resolve_cloth_cloth_contact_in_more_passes():
+    """With ``independent_impacts`` (the original's loop) a sheet dropped onto another lands
+    intersection-free, taking more impact-zone passes than with every impact at once (its
+    cloth–cloth impacts share vertices)."""
+    scene = dataclasses.replace(scenes.stacked_sheets(), disable=frozenset({"proximity"}))
+    passes = {}
+    for independent in (False, True):
+        sim, xs = run(dataclasses.replace(scene, independent_impacts=independent), 3)
+        assert_no_intersections(sim, xs)
+        passes[independent] = sum(sim.stats()["zone_iterations"])
+    assert passes[True] > passes[False] >= 1, passes
