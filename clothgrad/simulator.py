@@ -101,6 +101,8 @@ class Simulator:
             backward=collision_backward,
             time_gradient=contact_gradients == "full",
             independent_impacts=scene.independent_impacts,
+            # one impact per vertex and pass needs more passes: the original allows 100
+            max_iterations=100 if scene.independent_impacts else ResponseSettings.max_iterations,
         )
         self._stats: dict[int, dict] = {}
         self._fallback_warned = False
