@@ -89,7 +89,9 @@ def run_ablation(
 
     Returns:
         ``{"cases": [{resolution, num_qps, sparse_kkt_qps (QPs whose KKT system was too large to
-        solve densely and was timed with sparse LU), kkt: {matrix_size_mean, matrix_size_std,
+        solve densely and was timed with sparse LU), dense_baseline: {num_qps, kkt, qr,
+        speedup_size, speedup_runtime} (over the others), per_qp: {kkt_size, qr_size, kkt_s,
+        qr_s, kkt_dense} lists, kkt: {matrix_size_mean, matrix_size_std,
         runtime_mean, runtime_std}, qr: {...}, speedup_size, speedup_runtime,
         qp_gradient_difference, rank_deficient_qps, qp_multiplier_split_difference,
         gradient_difference, gradient_max, gradient_median, forward_s,
@@ -144,7 +146,9 @@ def format_table(result: dict[str, Any]) -> str:
     for case in result["cases"]:
         lines.append(
             f"{case['resolution']}x{case['resolution']}: {case['impacts']} impacts; "
-            f"{case['sparse_kkt_qps']} of {case['num_qps']} QPs too large for the dense KKT baseline (timed with sparse LU); "
+            f"{case['sparse_kkt_qps']} of {case['num_qps']} QPs too large for the dense KKT baseline (timed with sparse LU; "
+            f"over the {case['dense_baseline']['num_qps']} dense ones the speedups are "
+            f"{case['dense_baseline']['speedup_size']:.1f} / {case['dense_baseline']['speedup_runtime']:.1f}); "
             f"forward {case['forward_s']:.2f} s, "
             f"backward {case['backward_s']:.2f} s (qr) / {case['kkt_backward_s']:.2f} s (kkt); "
             f"per QP the two modes' unique gradients differ by at most {case['qp_gradient_difference']:.1e} (relative); "
@@ -178,12 +182,11 @@ def _run_resolution(
         gradients[mode] = x0.grad
         if mode == "qr":
             recorded, impacts = calls, sum(sim.stats()["impacts"])
-    kkt_sizes, qr_sizes, kkt_times, qr_times = [], [], [], []
+    kkt_sizes, qr_sizes, kkt_times, qr_times, dense_flags = [], [], [], [], []
     unique_differences, split_differences = [], []
-    sparse_kkt = 0
     for call in recorded:
         baseline, dense = _dense_baseline(call)
-        sparse_kkt += not dense
+        dense_flags.append(dense)
         kkt, kkt_time = _timed(ADJOINTS["kkt"], baseline, repeats)
         qr, qr_time = _timed(ADJOINTS["qr"], call, repeats)
         kkt = _on_pattern(kkt, call.problem[2])
@@ -200,10 +203,20 @@ def _run_resolution(
     difference = float((gradients["qr"] - gradients["kkt"]).abs().max()) / scale if scale > 0 else 0.0
     forward, backward = timings["qr"]
     kkt_summary, qr_summary = _summary(kkt_sizes, kkt_times), _summary(qr_sizes, qr_times)
+    dense_rows = [k for k, dense in enumerate(dense_flags) if dense]
+    dense_kkt = _summary([kkt_sizes[k] for k in dense_rows], [kkt_times[k] for k in dense_rows])
+    dense_qr = _summary([qr_sizes[k] for k in dense_rows], [qr_times[k] for k in dense_rows])
     case = {
         "resolution": resolution,
         "num_qps": len(recorded),
-        "sparse_kkt_qps": sparse_kkt,
+        "sparse_kkt_qps": len(dense_flags) - len(dense_rows),
+        "dense_baseline": {
+            "num_qps": len(dense_rows), "kkt": dense_kkt, "qr": dense_qr,
+            "speedup_size": _ratio(dense_kkt["matrix_size_mean"], dense_qr["matrix_size_mean"]),
+            "speedup_runtime": _ratio(dense_kkt["runtime_mean"], dense_qr["runtime_mean"]),
+        },
+        "per_qp": {"kkt_size": kkt_sizes, "qr_size": qr_sizes, "kkt_s": kkt_times, "qr_s": qr_times,
+                   "kkt_dense": dense_flags},
         "impacts": impacts,
         "kkt": kkt_summary,
         "qr": qr_summary,
