@@ -39,6 +39,7 @@ import scipy.sparse as sp
 from clothgrad import Simulator, State, load_scene
 from clothgrad.benchmarks.environment import format_columns, library_versions, machine_info, write_json
 from clothgrad.response import ADJOINTS, RecordedBackward, record_backwards
+from clothgrad.response.qp import DENSE_ENTRY_LIMIT
 
 PAPER_TABLE_1 = {
     16: {"kkt_size": "599 ± 76", "kkt_runtime": "0.33 ± 0.13", "qr_size": "66 ± 26", "qr_runtime": "0.013 ± 0.0019", "speedup_size": 8.9, "speedup_runtime": 25},
@@ -87,7 +88,10 @@ def run_ablation(
         command: The command line to record (default: ``sys.argv``).
 
     Returns:
-        ``{"cases": [{resolution, num_qps, kkt: {matrix_size_mean, matrix_size_std,
+        ``{"cases": [{resolution, num_qps, sparse_kkt_qps (QPs whose KKT system was too large to
+        solve densely and was timed with sparse LU), dense_baseline: {num_qps, kkt, qr,
+        speedup_size, speedup_runtime} (over the others), per_qp: {kkt_size, qr_size, kkt_s,
+        qr_s, kkt_dense} lists, kkt: {matrix_size_mean, matrix_size_std,
         runtime_mean, runtime_std}, qr: {...}, speedup_size, speedup_runtime,
         qp_gradient_difference, rank_deficient_qps, qp_multiplier_split_difference,
         gradient_difference, gradient_max, gradient_median, forward_s,
@@ -141,7 +145,11 @@ def format_table(result: dict[str, Any]) -> str:
              format_columns(paper, _COLUMNS)]
     for case in result["cases"]:
         lines.append(
-            f"{case['resolution']}x{case['resolution']}: {case['impacts']} impacts; forward {case['forward_s']:.2f} s, "
+            f"{case['resolution']}x{case['resolution']}: {case['impacts']} impacts; "
+            f"{case['sparse_kkt_qps']} of {case['num_qps']} QPs too large for the dense KKT baseline (timed with sparse LU; "
+            f"over the {case['dense_baseline']['num_qps']} dense ones the speedups are "
+            f"{case['dense_baseline']['speedup_size']:.1f} / {case['dense_baseline']['speedup_runtime']:.1f}); "
+            f"forward {case['forward_s']:.2f} s, "
             f"backward {case['backward_s']:.2f} s (qr) / {case['kkt_backward_s']:.2f} s (kkt); "
             f"per QP the two modes' unique gradients differ by at most {case['qp_gradient_difference']:.1e} (relative); "
             f"{case['rank_deficient_qps']} QPs have dependent active constraints, whose per-row G, h gradients "
@@ -174,11 +182,14 @@ def _run_resolution(
         gradients[mode] = x0.grad
         if mode == "qr":
             recorded, impacts = calls, sum(sim.stats()["impacts"])
-    kkt_sizes, qr_sizes, kkt_times, qr_times = [], [], [], []
+    kkt_sizes, qr_sizes, kkt_times, qr_times, dense_flags = [], [], [], [], []
     unique_differences, split_differences = [], []
     for call in recorded:
-        kkt, kkt_time = _timed(ADJOINTS["kkt"], call, repeats)
+        baseline, dense = _dense_baseline(call)
+        dense_flags.append(dense)
+        kkt, kkt_time = _timed(ADJOINTS["kkt"], baseline, repeats)
         qr, qr_time = _timed(ADJOINTS["qr"], call, repeats)
+        kkt = _on_pattern(kkt, call.problem[2])
         kkt_sizes.append(kkt.system_size)
         qr_sizes.append(qr.system_size)
         kkt_times.append(kkt_time)
@@ -192,9 +203,20 @@ def _run_resolution(
     difference = float((gradients["qr"] - gradients["kkt"]).abs().max()) / scale if scale > 0 else 0.0
     forward, backward = timings["qr"]
     kkt_summary, qr_summary = _summary(kkt_sizes, kkt_times), _summary(qr_sizes, qr_times)
+    dense_rows = [k for k, dense in enumerate(dense_flags) if dense]
+    dense_kkt = _summary([kkt_sizes[k] for k in dense_rows], [kkt_times[k] for k in dense_rows])
+    dense_qr = _summary([qr_sizes[k] for k in dense_rows], [qr_times[k] for k in dense_rows])
     case = {
         "resolution": resolution,
         "num_qps": len(recorded),
+        "sparse_kkt_qps": len(dense_flags) - len(dense_rows),
+        "dense_baseline": {
+            "num_qps": len(dense_rows), "kkt": dense_kkt, "qr": dense_qr,
+            "speedup_size": _ratio(dense_kkt["matrix_size_mean"], dense_qr["matrix_size_mean"]),
+            "speedup_runtime": _ratio(dense_kkt["runtime_mean"], dense_qr["runtime_mean"]),
+        },
+        "per_qp": {"kkt_size": kkt_sizes, "qr_size": qr_sizes, "kkt_s": kkt_times, "qr_s": qr_times,
+                   "kkt_dense": dense_flags},
         "impacts": impacts,
         "kkt": kkt_summary,
         "qr": qr_summary,
@@ -211,6 +233,29 @@ def _run_resolution(
         "kkt_backward_s": timings["kkt"][1],
     }
     return case, {"kkt_size": kkt_sizes, "kkt_time": kkt_times, "qr_size": qr_sizes, "qr_time": qr_times}
+
+
+def _dense_baseline(call: RecordedBackward) -> tuple[RecordedBackward, bool]:
+    """The call with a dense ``G`` for the paper's baseline (eq. 13 solved densely, as OptNet
+    does) where its (n + m)² matrix fits the dense budget; a zone solved sparsely beyond that
+    keeps its sparse G, whose KKT system is then solved by sparse LU (a stronger baseline)."""
+    x_tilde, w, G, h = call.problem
+    if not sp.issparse(G):
+        return call, True
+    if (G.shape[0] + G.shape[1]) ** 2 > DENSE_ENTRY_LIMIT:
+        return call, False
+    return dataclasses.replace(call, problem=(x_tilde, w, G.toarray(), h)), True
+
+
+def _on_pattern(result, G):
+    """A backward result whose G gradient is read at a sparse ``G``'s nonzeros (so that a dense
+    baseline compares with the sparse QR result)."""
+    if not sp.issparse(G) or sp.issparse(result.G):
+        return result
+    G = G.tocsr()
+    rows = np.repeat(np.arange(G.shape[0]), np.diff(G.indptr))
+    values = np.asarray(result.G)[rows, G.indices]
+    return dataclasses.replace(result, G=sp.csr_matrix((values, G.indices, G.indptr), shape=G.shape))
 
 
 def _timed(backward, call: RecordedBackward, repeats: int):
