@@ -206,8 +206,8 @@ def resolve_impacts(
         clock = time.perf_counter()
         try:
             z = _solve_zones(
-                x0, x_tilde, zones, impacts, ImpactGeometry.concatenate(geometry), obstacle1, mass, settings, stats,
-                solved, rigid,
+                x0, x_tilde, z.detach(), zones, impacts, ImpactGeometry.concatenate(geometry), obstacle1, mass,
+                settings, stats, solved, rigid,
             )
         except _ZoneQPFailure as failure:
             dump = _dump(step, x0, x_tilde, obstacle0, obstacle1, mass)
@@ -341,17 +341,19 @@ def _zone_vertices_touched(impacts: Impacts, zones, vertex_count: int) -> np.nda
 
 
 def _solve_zones(
-    x0: torch.Tensor, x_tilde: torch.Tensor, zones, impacts: Impacts, geometry: ImpactGeometry, obstacle1: torch.Tensor,
-    mass: torch.Tensor, settings: ResponseSettings, stats: ResponseStats, solved: dict[bytes, torch.Tensor],
-    rigid: torch.Tensor,
+    x0: torch.Tensor, x_tilde: torch.Tensor, iterate: torch.Tensor, zones, impacts: Impacts, geometry: ImpactGeometry,
+    obstacle1: torch.Tensor, mass: torch.Tensor, settings: ResponseSettings, stats: ResponseStats,
+    solved: dict[bytes, torch.Tensor], rigid: torch.Tensor,
 ) -> torch.Tensor:
     """Each zone's QP from the target ``x_tilde`` with all of the zone's impacts so far.
 
-    ``solved`` maps a zone's impact indices to its solution [n, 3] from an earlier pass: a zone
-    whose impacts did not change has the same QP, so it is not solved again. A zone whose
-    constraints are infeasible moves rigidly (``_rigid_motion``), or is frozen at ``x0`` when it
-    holds vertices that moved rigidly on an earlier pass; ``rigid`` [V] marks those vertices
-    (updated). A QP that fails otherwise raises ``_ZoneQPFailure``.
+    ``iterate`` [V, 3] holds the positions of the last pass (a constant), from which the sparse
+    method picks its first working set of constraints. ``solved`` maps a zone's impact indices to
+    its solution [n, 3] from an earlier pass: a zone whose impacts did not change has the same QP,
+    so it is not solved again. A zone whose constraints are infeasible moves rigidly
+    (``_rigid_motion``), or is frozen at ``x0`` when it holds vertices that moved rigidly on an
+    earlier pass; ``rigid`` [V] marks those vertices (updated). A QP that fails otherwise raises
+    ``_ZoneQPFailure``.
     """
     vertex_count = x_tilde.shape[0]
     updated = x_tilde
@@ -372,7 +374,7 @@ def _solve_zones(
         target = x_tilde[index].reshape(-1).to(torch.float64)
         m, n = constraints.shape
         try:
-            solution, solver = _solve_zone(target, constraints, w, settings)
+            solution, solver = _solve_zone(target, constraints, w, settings, guess=iterate[index].reshape(-1))
         except QPError as error:
             if not error.infeasible:
                 raise _ZoneQPFailure((zone_index, len(zone_vertices), m), error) from error
@@ -391,10 +393,13 @@ def _solve_zones(
     return updated
 
 
-def _solve_zone(target: torch.Tensor, constraints, w: torch.Tensor, settings: ResponseSettings) -> tuple[torch.Tensor, str]:
+def _solve_zone(
+    target: torch.Tensor, constraints, w: torch.Tensor, settings: ResponseSettings, *, guess: torch.Tensor
+) -> tuple[torch.Tensor, str]:
     """One zone's QP, dense where it is small (and the kkt backward's (n + m)² matrix fits),
-    sparse otherwise or where the dense methods fail; returns the solution and ``"dense"`` or
-    ``"sparse"``. Raises ``QPError`` (infeasible, or the sparse method failed)."""
+    sparse otherwise or where the dense methods fail (starting from the constraints the positions
+    ``guess`` [3 n] violate or nearly meet); returns the solution and ``"dense"`` or ``"sparse"``.
+    Raises ``QPError`` (infeasible, or the sparse method failed)."""
     constraints = dataclasses.replace(
         constraints, values=constraints.values.to(torch.float64), h=constraints.h.to(torch.float64)
     )
@@ -411,7 +416,10 @@ def _solve_zone(target: torch.Tensor, constraints, w: torch.Tensor, settings: Re
             if error.infeasible:
                 raise
     cap = SPARSE_MAX_ITERATIONS if settings.qp_max_iterations is None else settings.qp_max_iterations
-    return sparse_zone_qp(target, constraints, w, mode=settings.backward, max_iterations=cap), "sparse"
+    solution = sparse_zone_qp(
+        target, constraints, w, mode=settings.backward, max_iterations=cap, guess=guess.to(torch.float64)
+    )
+    return solution, "sparse"
 
 
 def _rigid_motion(start: torch.Tensor, target: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:

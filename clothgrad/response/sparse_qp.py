@@ -24,11 +24,21 @@ m = 13,867 on the loaded 2-core machine), where Clarabel's full KKT factorizatio
 the same zone. The solution is accepted with the dense path's test (relative KKT residual
 ≤ 1e-10) and its active set is read off (``_active_set``). Infeasible constraints make the
 multipliers grow without bound; ``λ / Σλ`` is then a Farkas certificate (``Gᵀ y ≈ 0``,
-``hᵀ y > 0``), and the solve raises an infeasible ``QPError``. Measured and not kept: starting
-from the previous impact-zone pass's solution (21 instead of 23 iterations) or from its active
-constraints with violated ones joining (3–4 runs, no faster in all); Gondzio's centrality
+``hᵀ y > 0``), and the solve raises an infeasible ``QPError``.
+
+**Working sets.** Between impact-zone passes a zone's QP gains a few to a few thousand rows and its
+solution moves little, so with a ``guess`` (the previous pass's positions) the interior point runs
+on a working set of rows (those violated or nearly tight at the guess, ~3,000 of 29,000 on the
+diffsim 64 × 64 pyramid) that grows until its solution violates no other row
+(``_working_set_solve``). A solve that, nearly converged, already violates an outside row stops
+early and the next one starts warm from its iterate. Measured on 14 sparse QPs of steps 2–3 of
+that pyramid (loaded 2-core machine): 23.5 s against 37.1 s for the whole problems, and about half
+the time of working sets that join only violated rows after each full cold solve (4–6 solves
+each, 1 to 9 rows joining in the last). Measured and not kept:
+warm starts from the previous pass alone (21 instead of 23 iterations); Gondzio's centrality
 correctors (10 % fewer iterations, each an extra refined solve: slower in all); Mehrotra's
-least-squares starting point (no fewer iterations).
+least-squares starting point (no fewer iterations); a primal–dual active-set method on
+``G W⁻¹ Gᵀ`` from the guess's tight rows (those rows are dependent: it did not converge).
 
 **Backward.** The kept (active) constraints couple only the coordinates they touch: the adjoint
 system of the QR method (comment above ``qp_backward_qr``) splits into independent blocks, one per
@@ -40,6 +50,8 @@ singular (dependent active constraints), per component by the dense baseline.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import numpy as np
 import scipy.sparse as sp
@@ -80,23 +92,50 @@ _REFINED = 1e-14
 _STEP_TO_BOUNDARY = 0.995
 _ACTIVE_RATIO = 1e3
 """An active constraint's multiplier exceeds its slack this many times (both relative; see ``_active_set``)."""
+_WORKING_MARGIN = 1e-6
+"""Rows of a working set start with a slack below this share of the constraint scale at the guess."""
+_WORKING_SHARE = 0.5
+"""A working set of more than this share of the rows saves less than its extra rounds cost: the
+whole problem is solved instead."""
+_WORKING_ROUNDS = 10
+"""Rounds of joining rows before all rows join (a bound on the work; the pyramid's zones need 1–5)."""
+_SCREEN_RESIDUAL = 1e-8
+"""From this relative KKT residual on, a working-set solve also tests the rows outside the set
+and stops early when the iterate violates one of them clearly (``_SCREEN_FACTOR``)."""
+_SCREEN_FACTOR = 10.0
+"""An outside row is violated clearly when by more than this times the iterate's own largest
+violation of its working rows."""
+_ANTICIPATE = 1e-4
+"""After such an early stop the rows violated or within this share of the constraint scale of
+tight join (they would likely be violated by the next solution)."""
+_WARM_SHIFT = 1e-2
+"""A warm start lifts the last slacks and multipliers to this share of a cold start's."""
 _DIVERGENCE = 1e4
 """Multipliers this many times their start may be diverging: from then on each iteration tests
 them as a certificate of infeasibility (cheap: one product with Gᵀ)."""
 
 
-def solve_sparse_zone_qp(x_tilde, w_diag, G, h, *, max_iterations: int = SPARSE_MAX_ITERATIONS) -> QPSolution:
+def solve_sparse_zone_qp(
+    x_tilde, w_diag, G, h, *, max_iterations: int = SPARSE_MAX_ITERATIONS, guess=None
+) -> QPSolution:
     """Solve the zone QP with a sparse ``G`` by the interior-point method above.
+
+    With a ``guess`` of the solution (the previous impact-zone pass's positions of the zone) the
+    interior point runs on a working set of constraints, those violated or nearly tight at the
+    guess, and the constraints its solution violates join until it violates none (see
+    ``_working_set_solve``): the solution of the full problem, found from a fraction of its rows.
 
     Args:
         x_tilde: Target positions x̃ [n], m.
         w_diag: Positive weights w [n].
         G: Constraint matrix [m, n], SciPy sparse.
         h: Constraint offsets [m], m.
-        max_iterations: Cap on interior-point iterations.
+        max_iterations: Cap on interior-point iterations (of each solve on a working set).
+        guess: Optional positions [n] near the solution (only the choice of rows depends on it).
 
     Returns:
-        The solution (``iterations``: interior-point iterations), relative KKT residual ≤ 1e-10.
+        The solution (``iterations``: interior-point iterations, summed over the working sets),
+        relative KKT residual ≤ 1e-10.
 
     Raises:
         ValueError: Wrong shapes, NaN/inf, or non-positive weights.
@@ -118,9 +157,15 @@ def solve_sparse_zone_qp(x_tilde, w_diag, G, h, *, max_iterations: int = SPARSE_
             f"infeasible: constraint {bad} has a zero row of G and h > 0 ({h[bad]:.3g})",
             n=n, m=m, iterations=0, residual=np.inf, infeasible=True,
         )
+    if np.all(G @ x_tilde + h <= 0):  # x̃ is feasible: the solution, with no active constraint
+        return QPSolution(z=x_tilde.copy(), lam=lam, active=lam > 0, iterations=0, kkt_residual=0.0)
     live = np.flatnonzero(~empty)
-    z, lam_live, iterations = _interior_point(x_tilde, w_diag, G[live], h[live], max_iterations)
-    lam[live] = lam_live
+    if guess is None:
+        z, lam_live, iterations, _ = _interior_point(x_tilde, w_diag, G[live], h[live], max_iterations)
+        lam[live] = lam_live
+    else:
+        guess = np.asarray(guess, dtype=np.float64)
+        z, lam, iterations = _working_set_solve(x_tilde, w_diag, G, h, live, guess, max_iterations)
     residual = kkt_residual(x_tilde, w_diag, G, h, z, lam).max
     if residual > _ACCEPTED_RESIDUAL:
         raise QPError(
@@ -128,6 +173,64 @@ def solve_sparse_zone_qp(x_tilde, w_diag, G, h, *, max_iterations: int = SPARSE_
         )
     active = _active_set(G, h, z, lam, abs(G))
     return QPSolution(z=z, lam=lam, active=active, iterations=iterations, kkt_residual=residual)
+
+
+def _working_set_solve(x_tilde, w, G: sp.csr_matrix, h, live: np.ndarray, guess: np.ndarray, max_iterations: int):
+    """The interior point on a growing working set of the rows ``live``; returns (z, λ [m], iterations).
+
+    A convex QP's solution on a subset of its constraints that satisfies all the others solves the
+    whole problem (the others' multipliers are 0; its KKT conditions are those of the whole
+    problem). Between impact-zone passes a zone gains a few to a few thousand impacts of tens of
+    thousands and keeps most of its active constraints, so the working set starts with the rows
+    violated or within ``_WORKING_MARGIN`` of tight at the guess (the previous solution: its
+    active rows are tight there). A solve ends either converged, and the rows its solution violates
+    (by more than ``_TARGET_RESIDUAL`` of the constraint scale, the interior point's own accuracy)
+    join, or early, once nearly converged it clearly violates an outside row
+    (``_SCREEN_RESIDUAL``, ``_SCREEN_FACTOR``): then the rows within ``_ANTICIPATE`` of tight
+    join too, and the next solve starts warm from its iterate. After ``_WORKING_ROUNDS`` rounds
+    the remaining rows all join. Only a converged solve that violates no row ends the loop.
+    """
+    m = G.shape[0]
+    scale = max((abs(G) @ np.abs(x_tilde) + np.abs(h)).max(), np.finfo(np.float64).tiny)
+    candidate = np.zeros(m, dtype=bool)
+    candidate[live] = True
+    working = candidate & (G @ guess + h >= -_WORKING_MARGIN * scale)
+    if working.sum() > _WORKING_SHARE * live.size:  # e.g. the first pass: its guess x̃ violates nearly all
+        z, lam_live, iterations, _ = _interior_point(x_tilde, w, G[live], h[live], max_iterations)
+        lam = np.zeros(m)
+        lam[live] = lam_live
+        return z, lam, iterations
+    if not working.any():  # x̃ violates some row (see solve_sparse_zone_qp)
+        working = candidate & (G @ x_tilde + h > 0)
+    iterations = 0
+    lam = np.zeros(m)
+    warm = None
+    for round_index in range(_WORKING_ROUNDS + 1):
+        if round_index == _WORKING_ROUNDS:
+            working = candidate
+        rows = np.flatnonzero(working)
+        outside = np.flatnonzero(candidate & ~working)
+        G_outside, h_outside = G[outside], h[outside]
+
+        def clearly_violates_outside(z: np.ndarray, own_violation: float) -> bool:
+            limit = max(_TARGET_RESIDUAL * scale, _SCREEN_FACTOR * own_violation)
+            return bool(np.any(G_outside @ z + h_outside > limit))
+
+        z, lam_rows, count, converged = _interior_point(
+            x_tilde, w, G[rows], h[rows], max_iterations,
+            warm=None if warm is None else (warm[0], warm[1][rows]),
+            screen=clearly_violates_outside if outside.size else None,
+        )
+        iterations += count
+        lam = np.zeros(m)
+        lam[rows] = lam_rows
+        margin = _TARGET_RESIDUAL if converged else -_ANTICIPATE
+        joining = candidate & ~working & (G @ z + h > margin * scale)
+        if converged and not joining.any():
+            break
+        working |= joining
+        warm = (z, lam)
+    return z, lam, iterations
 
 
 class _NormalMatrix:
@@ -151,40 +254,65 @@ class _NormalMatrix:
         keys = np.concatenate([G.indices[pair_first] * n + G.indices[pair_second], np.arange(n) * (n + 1)])
         unique, target = np.unique(keys, return_inverse=True)
         self._pattern = CholeskyPattern(unique // n, unique % n, n)
-        self._target = target[: pair_first.size]
-        self._diagonal_target = target[pair_first.size :]
-        self._pair_row = np.broadcast_to(np.arange(m)[:, None], pair_valid.shape)[pair_valid]
-        self._pair_product = G.data[pair_first] * G.data[pair_second]
-        self._size = unique.size
+        # the place of each entry of the pattern in CHOLMOD's order
+        place = np.empty(unique.size, dtype=np.int64)
+        place[self._pattern.order] = np.arange(unique.size)
+        pair_row = np.broadcast_to(np.arange(m)[:, None], pair_valid.shape)[pair_valid]
+        # the matrix values in CHOLMOD's order are ``products @ D`` plus the diagonal
+        self._products = sp.csr_matrix(
+            (G.data[pair_first] * G.data[pair_second], (place[target[: pair_first.size]], pair_row)),
+            shape=(unique.size, m),
+        )
+        self._diagonal_place = place[target[pair_first.size :]]
         self._diagonal = diagonal
         self._factor = self._pattern.analyse()
 
     def factorize(self, weights: np.ndarray) -> None:
         """Factorize ``diag(self._diagonal) + Gᵀ diag(weights) G``."""
-        values = np.bincount(self._target, weights=weights[self._pair_row] * self._pair_product, minlength=self._size)
-        values[self._diagonal_target] += self._diagonal
-        self._pattern.load(values[self._pattern.order])
+        values = self._products @ weights
+        values[self._diagonal_place] += self._diagonal
+        self._pattern.load(values)
         self._pattern.factorize(self._factor)
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         return cholesky_solve(self._factor, rhs)
 
 
-def _interior_point(x_tilde, w, G: sp.csr_matrix, h, max_iterations: int) -> tuple[np.ndarray, np.ndarray, int]:
-    """Mehrotra's predictor–corrector method on rows of G that are not zero; returns (z, λ, iterations)."""
+def _interior_point(
+    x_tilde, w, G: sp.csr_matrix, h, max_iterations: int, *,
+    warm: tuple[np.ndarray, np.ndarray] | None = None, screen: Callable[[np.ndarray, float], bool] | None = None,
+) -> tuple[np.ndarray, np.ndarray, int, bool]:
+    """Mehrotra's predictor–corrector method on rows of G that are not zero.
+
+    Args:
+        warm: Optional start (z [n], λ [m]), e.g. an earlier working set's iterate (its rows'
+            multipliers, 0 for rows that joined since): slacks and multipliers are lifted to
+            ``_WARM_SHIFT`` of a cold start's, which keeps the start interior and near the path.
+        screen: Optional test ``screen(z, own_violation)`` called from a relative KKT residual of
+            ``_SCREEN_RESIDUAL`` on; when it is true the method stops early.
+
+    Returns:
+        (z, λ, iterations, converged): ``converged`` is false after an early stop.
+    """
     m, n = G.shape
     Gt = G.T.tocsr()
     abs_G, abs_Gt = abs(G), abs(Gt)
-    z = x_tilde.copy()
-    violation = G @ z + h
+    z = x_tilde.copy() if warm is None else warm[0].copy()
+    violation = G @ x_tilde + h
     scale = max(float(np.abs(violation).max()), np.finfo(np.float64).tiny)
-    s = np.maximum(-violation, 0.0) + scale
-    lam = np.full(m, scale * float(w.mean()))
-    start = float(lam.max())
+    lam_scale = scale * float(w.mean())
+    # the cold start's complementarity and multipliers set the scales of the tests below
+    mu_start = lam_scale * float(np.mean(np.maximum(-violation, 0.0) + scale))
+    start = lam_scale
+    if warm is None:
+        s = np.maximum(-violation, 0.0) + scale
+        lam = np.full(m, lam_scale)
+    else:
+        s = np.maximum(-(G @ z + h), 0.0) + _WARM_SHIFT * scale
+        lam = np.maximum(warm[1], _WARM_SHIFT * lam_scale)
     delta_z = _REGULARIZATION * float(w.max())
     delta_lam = _REGULARIZATION / float(w.max())
     normal = _NormalMatrix(G, w + delta_z)
-    mu_start = s @ lam / m
     residuals = []
     previous_lam = lam
     for iteration in range(max_iterations + 1):
@@ -197,7 +325,9 @@ def _interior_point(x_tilde, w, G: sp.csr_matrix, h, max_iterations: int) -> tup
         # done at the target, or once an acceptable residual stops falling (rounding)
         stalled = len(residuals) > _STALL and residuals[-1] > 0.5 * residuals[-1 - _STALL]
         if residuals[-1] <= _TARGET_RESIDUAL or (stalled and residuals[-1] <= _ACCEPTED_RESIDUAL):
-            return z, lam, iteration
+            return z, lam, iteration, True
+        if screen is not None and residuals[-1] <= _SCREEN_RESIDUAL and screen(z, max(float((primal - s).max()), 0.0)):
+            return z, lam, iteration, False
         if float(lam.max()) > _DIVERGENCE * start:
             _raise_if_infeasible(G, Gt, h, lam, m, n, iteration)
         if iteration == max_iterations:
@@ -398,11 +528,11 @@ class SparseZoneQP(torch.autograd.Function):
     (float64; solved on the CPU). ``sparse_zone_qp`` is the call with keywords."""
 
     @staticmethod
-    def forward(ctx, x_tilde, values, h, w_diag, structure, mode, max_iterations):  # type: ignore[override]
+    def forward(ctx, x_tilde, values, h, w_diag, structure, mode, max_iterations, guess):  # type: ignore[override]
         indptr, indices, shape = structure
         G = sp.csr_matrix((values.detach().cpu().numpy(), indices, indptr), shape=shape)
         problem = (x_tilde.detach().cpu().numpy(), w_diag.detach().cpu().numpy(), G, h.detach().cpu().numpy())
-        sol = solve_sparse_zone_qp(*problem, max_iterations=max_iterations)
+        sol = solve_sparse_zone_qp(*problem, max_iterations=max_iterations, guess=guess)
         save_zone_solution(ctx, sol, problem, mode)
         return torch.as_tensor(sol.z, dtype=x_tilde.dtype, device=x_tilde.device)
 
@@ -420,6 +550,7 @@ class SparseZoneQP(torch.autograd.Function):
             None,
             None,
             None,
+            None,
         )
 
 
@@ -430,6 +561,7 @@ def sparse_zone_qp(
     *,
     mode: BackwardMode = "qr",
     max_iterations: int = SPARSE_MAX_ITERATIONS,
+    guess: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Solve a zone QP given by its constraints' nonzeros, differentiably (``SparseZoneQP``).
 
@@ -439,6 +571,8 @@ def sparse_zone_qp(
         w_diag: Positive weights w [n], float64 (differentiated).
         mode: Backward method: ``"qr"`` (the paper's, per component) or ``"kkt"`` (eq. 13, sparse).
         max_iterations: Cap on interior-point iterations.
+        guess: Optional positions [n] near the solution, e.g. the previous impact-zone pass's
+            (a constant: the solution does not depend on it; see ``solve_sparse_zone_qp``).
 
     Returns:
         The optimal positions z* [n], float64, on the device of ``x_tilde``.
@@ -452,4 +586,7 @@ def sparse_zone_qp(
     rows = constraints.rows.cpu().numpy()
     indptr = np.searchsorted(rows, np.arange(m + 1)).astype(np.int64)
     structure = (indptr, constraints.columns.cpu().numpy(), (m, n))
-    return SparseZoneQP.apply(x_tilde, constraints.values, constraints.h, w_diag, structure, mode, max_iterations)
+    start = None if guess is None else guess.detach().cpu().numpy().astype(np.float64)
+    return SparseZoneQP.apply(
+        x_tilde, constraints.values, constraints.h, w_diag, structure, mode, max_iterations, start
+    )

@@ -126,7 +126,7 @@ def test_an_infeasible_zone_moves_rigidly_and_is_reported(monkeypatch):
         moves.append((start, moved))
         return moved
 
-    def infeasible(target, constraints, w, settings):
+    def infeasible(target, constraints, w, settings, **_):
         m, n = constraints.shape
         raise impact_zones.QPError("infeasible (test)", n=n, m=m, iterations=0, residual=float("inf"), infeasible=True)
 

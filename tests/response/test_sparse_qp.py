@@ -9,6 +9,7 @@ import torch
 
 from clothgrad.response import QPError, kkt_residual, qp_backward_kkt, qp_backward_qr, solve_zone_qp
 from clothgrad.response.constraints import ZoneConstraints
+from clothgrad.response import sparse_qp
 from clothgrad.response.sparse_qp import solve_sparse_zone_qp, sparse_zone_qp
 
 from test_qp import known_problem, relative_error
@@ -50,6 +51,77 @@ def test_large_zone_qr_backward_equals_kkt_backward(large_zone):
     assert qr.system_size == 900 and kkt.system_size == 1800 + 4000
 
 
+def _working_set_rounds(monkeypatch) -> list[int]:
+    """Record the row count of each interior-point solve of the sparse path."""
+    rows = []
+    solve = sparse_qp._interior_point
+
+    def recording(x_tilde, w, G, h, max_iterations, **options):
+        rows.append(G.shape[0])
+        return solve(x_tilde, w, G, h, max_iterations, **options)
+
+    monkeypatch.setattr(sparse_qp, "_interior_point", recording)
+    return rows
+
+
+@pytest.mark.parametrize("spread", [0.05, 0.3])
+def test_large_zone_with_a_guess_gives_the_same_solution_and_gradients(large_zone, monkeypatch, spread):
+    """A guess near the solution (the known one, moved by ``spread``) makes the sparse path solve
+    growing working sets of rows (several, each smaller than the zone); it returns the same
+    solution, active set and QR and KKT gradients as the solve without a guess, with the KKT
+    residual <= 1e-10 over all rows and the multipliers of rows never in a working set exactly 0."""
+    p = large_zone
+    G = sp.csr_matrix(p.G)
+    full = solve_sparse_zone_qp(p.x_tilde, p.w_diag, G, p.h)
+    guess = p.z + spread * np.random.default_rng(5).normal(size=p.z.shape)
+    rounds = _working_set_rounds(monkeypatch)
+    sol = solve_sparse_zone_qp(p.x_tilde, p.w_diag, G, p.h, guess=guess)
+    assert len(rounds) >= 2 and max(rounds) < G.shape[0]
+    assert kkt_residual(p.x_tilde, p.w_diag, G, p.h, sol.z, sol.lam).max <= 1e-10
+    assert relative_error(sol.z, full.z) < 1e-10 and relative_error(sol.z, p.z) < 1e-10
+    np.testing.assert_array_equal(sol.active, full.active)
+    outside = sol.lam == 0
+    assert G.shape[0] - max(rounds) == outside.sum() and not np.any(sol.active & outside)
+    grad_z = np.random.default_rng(3).normal(size=p.x_tilde.shape)
+    for backward in (qp_backward_qr, qp_backward_kkt):
+        a, b = backward(sol, p.x_tilde, p.w_diag, G, p.h, grad_z), backward(full, p.x_tilde, p.w_diag, G, p.h, grad_z)
+        for name in ("x_tilde", "h", "w_diag"):
+            assert relative_error(getattr(a, name), getattr(b, name)) < 1e-9, (backward.__name__, name)
+        assert relative_error(a.G.data, b.G.data) < 1e-9
+    qr, kkt = (backward(sol, p.x_tilde, p.w_diag, G, p.h, grad_z) for backward in (qp_backward_qr, qp_backward_kkt))
+    for name in ("x_tilde", "h", "w_diag"):
+        assert relative_error(getattr(qr, name), getattr(kkt, name)) < 1e-9, name
+
+
+@pytest.mark.parametrize("where", ["far", "unconstrained"])
+def test_a_guess_far_from_the_solution_still_gives_the_solution(large_zone, where):
+    """A guess far from the solution (all rows violated or none tight) still ends at the known
+    solution with the KKT residual <= 1e-10."""
+    p = large_zone
+    G = sp.csr_matrix(p.G)
+    if where == "far":
+        guess = p.z + 50.0 * np.random.default_rng(7).normal(size=p.z.shape)
+    else:
+        guess = p.x_tilde - 1e3 * (G.T @ np.ones(G.shape[0]))
+    sol = solve_sparse_zone_qp(p.x_tilde, p.w_diag, G, p.h, guess=guess)
+    assert kkt_residual(p.x_tilde, p.w_diag, G, p.h, sol.z, sol.lam).max <= 1e-10
+    assert relative_error(sol.z, p.z) < 1e-10
+    np.testing.assert_array_equal(sol.active, p.lam > 0)
+
+
+@pytest.mark.parametrize("guess", [False, True])
+def test_a_feasible_target_is_the_solution(guess):
+    """When the target x̃ meets every constraint it is the solution, with all multipliers 0, with
+    or without a guess (one that violates rows included)."""
+    p = known_problem(11, 60, 80, active=0, window=12)
+    G = sp.csr_matrix(p.G)
+    start = p.x_tilde - (G.T @ np.ones(80)) if guess else None
+    assert np.any(G @ start + p.h > 0) if guess else True
+    sol = solve_sparse_zone_qp(p.x_tilde, p.w_diag, G, p.h, guess=start)
+    np.testing.assert_array_equal(sol.z, p.x_tilde)
+    assert not sol.lam.any() and sol.iterations == 0 and sol.kkt_residual == 0.0
+
+
 @pytest.mark.parametrize("n, m, active", [(30, 40, 10), (60, 40, 40), (90, 150, 30)])
 def test_sparse_path_matches_the_dense_path(n, m, active):
     """Forward and both backward modes agree with the dense methods on the same problem."""
@@ -74,18 +146,21 @@ def zone_constraints_of(G: np.ndarray, h: np.ndarray) -> ZoneConstraints:
     )
 
 
+@pytest.mark.parametrize("guess", [False, True])
 @pytest.mark.parametrize("mode", ["qr", "kkt"])
-def test_sparse_zone_qp_gradcheck(mode):
-    """The sparse path's backward (SparseZoneQP, both modes) matches central differences in x̃,
-    G's nonzeros, h and w (float64, a non-degenerate zone: the active set holds under ±1e-6)."""
+def test_sparse_zone_qp_gradcheck(mode, guess):
+    """The sparse path's backward (SparseZoneQP, both modes, with and without a guess: a working
+    set) matches central differences in x̃, G's nonzeros, h and w (float64, a non-degenerate zone:
+    the active set holds under ±1e-6)."""
     p = known_problem(5, 18, 12, active=5)
     constraints = zone_constraints_of(p.G, p.h)
     x = torch.tensor(p.x_tilde, requires_grad=True)
     w = torch.tensor(p.w_diag, requires_grad=True)
+    start = torch.tensor(p.z) if guess else None
 
     def solve(x, values, h, w):
         c = ZoneConstraints(constraints.rows, constraints.columns, values, h, constraints.shape)
-        return sparse_zone_qp(x, c, w, mode=mode)
+        return sparse_zone_qp(x, c, w, mode=mode, guess=start)
 
     assert torch.autograd.gradcheck(solve, (x, constraints.values, constraints.h, w), eps=1e-6, atol=1e-7, rtol=1e-5)
 
