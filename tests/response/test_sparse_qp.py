@@ -182,3 +182,14 @@ def test_iteration_cap_raises_qperror():
     with pytest.raises(QPError, match="iteration cap 3 reached") as failure:
         solve_sparse_zone_qp(p.x_tilde, p.w_diag, sp.csr_matrix(p.G), p.h, max_iterations=3)
     assert not failure.value.infeasible
+
+
+@pytest.mark.parametrize("high", [50, 2**40, 2**61])
+def test_unique_inverse_matches_numpy(high):
+    """The packed-sort unique used for the normal matrix's pattern equals ``np.unique`` with
+    ``return_inverse`` (repeated keys; keys too wide to pack take numpy's path)."""
+    keys = np.random.default_rng(high % 97).integers(0, high, 5000)
+    unique, inverse = sparse_qp._unique_inverse(keys)
+    expected_unique, expected_inverse = np.unique(keys, return_inverse=True)
+    np.testing.assert_array_equal(unique, expected_unique)
+    np.testing.assert_array_equal(inverse, expected_inverse)
