@@ -17,9 +17,14 @@ For impacts (``impact_candidates``) three things keep the work small:
   ``t c`` of all vertices changes no distance at any time, so a pair that comes within the
   thickness still has overlapping boxes there, while a cloth falling as a whole no longer sweeps
   huge boxes;
-- each pair found is tested, inside the same traversal, with the CCD's conservative prefilter
-  (``_ccd_kernels.may_hit``) on the float64 positions, so only the few pairs that may hit leave
-  the kernel;
+- each pair found is tested, inside the same traversal, first against the float64 boxes of its
+  two elements at the ends of ``_TIME_SLABS`` equal sub-intervals of the step (``EndBoxes``):
+  the pair is dropped when in every sub-interval some coordinate axis separates the boxes by
+  more than the prefilter's limit at both of its ends (the gap along a fixed axis is concave in
+  time, so it stays above the limit in between). That is the first test of the CCD's
+  conservative prefilter (``_ccd_kernels.may_hit``), made sharper by the sub-intervals and cheap
+  by reading two boxes instead of eight vertex positions; the survivors then get the full
+  prefilter on the float64 positions, so only the few pairs that may hit leave the kernel;
 - with a ``moved`` mask only the moved vertices, and the faces and edges touching them, are
   queried (the faces against the vertex tree), so later passes of the impact-zone loop cost in
   proportion to what moved.
@@ -32,10 +37,29 @@ import torch
 import warp as wp
 
 import clothgrad.forces._warp  # noqa: F401  (initializes Warp once, quietly)
-from clothgrad.collision._ccd_kernels import EDGE_EDGE, VERTEX_FACE, ccd_kernels
+from clothgrad.collision._ccd_kernels import EDGE_EDGE, PREFILTER_RTOL, VERTEX_FACE, ccd_kernels
 
 _ROUNDING_MARGIN = 1e-6
 """Relative widening of the float32 boxes [fraction of the scene's extent]."""
+_TIME_SLABS = 2
+"""Equal sub-intervals of the step whose end boxes the in-traversal separation test reads."""
+_CAPACITY_GROWTH = 2
+"""A pair kernel's first output capacity: this many times what the same query found last."""
+
+
+@wp.struct
+class EndBoxes:
+    """Float64 boxes of elements at the times ``s / _TIME_SLABS`` of the step (``s = 0 …
+    _TIME_SLABS``), and each element's largest absolute coordinate over the step.
+
+    Attributes:
+        lower, upper: Box corners [m], vec3d [M, _TIME_SLABS + 1].
+        scale: Largest absolute coordinate of the element's vertices at t = 0 and t = 1 [m], [M].
+    """
+
+    lower: wp.array2d(dtype=wp.vec3d)
+    upper: wp.array2d(dtype=wp.vec3d)
+    scale: wp.array(dtype=wp.float64)
 
 
 @dataclass(frozen=True)
@@ -58,6 +82,24 @@ class PrimitiveSet:
 @lru_cache(maxsize=None)
 def _kernels():
     may_hit = ccd_kernels(torch.float64).may_hit
+    prefilter_rtol = wp.constant(wp.float64(PREFILTER_RTOL))
+
+    @wp.func
+    def apart_in_every_slab(a: EndBoxes, i: int, b: EndBoxes, j: int, thickness: wp.float64):
+        # True if in every sub-interval a coordinate axis separates box i of a from box j of b
+        # by more than may_hit's limit, δ + PREFILTER_RTOL · A (A the pair's largest coordinate),
+        # at both ends of the sub-interval
+        limit = thickness + prefilter_rtol * wp.max(a.scale[i], b.scale[j])
+        for slab in range(_TIME_SLABS):
+            apart = bool(False)
+            for axis in range(3):
+                above = wp.min(a.lower[i, slab][axis] - b.upper[j, slab][axis], a.lower[i, slab + 1][axis] - b.upper[j, slab + 1][axis])
+                below = wp.min(b.lower[j, slab][axis] - a.upper[i, slab][axis], b.lower[j, slab + 1][axis] - a.upper[i, slab + 1][axis])
+                if above > limit or below > limit:
+                    apart = True
+            if not apart:
+                return False
+        return True
 
     # The pair kernels run one thread per query element ``queries[tid]``, walk the tree of the
     # other elements and, when ``prefilter`` is 1, keep only the pairs that pass the CCD's
@@ -66,8 +108,9 @@ def _kernels():
     @wp.func
     def keep_vertex_face(
         vertex: int, face: int, faces: wp.array2d(dtype=wp.int32), x0: wp.array(dtype=wp.vec3d),
-        x1: wp.array(dtype=wp.vec3d), thickness: wp.float64, prefilter: int, cloth_vertex_count: int,
-        capacity: int, count: wp.array(dtype=wp.int32), pairs: wp.array2d(dtype=wp.int32),
+        x1: wp.array(dtype=wp.vec3d), vertex_boxes: EndBoxes, face_boxes: EndBoxes, thickness: wp.float64,
+        prefilter: int, cloth_vertex_count: int, capacity: int, count: wp.array(dtype=wp.int32),
+        pairs: wp.array2d(dtype=wp.int32),
     ):
         # records (vertex, face) unless they share a vertex, both are on obstacles, or the
         # prefilter proves they never come within the thickness
@@ -79,6 +122,8 @@ def _kernels():
         if vertex >= cloth_vertex_count and a >= cloth_vertex_count:
             return
         if prefilter == 1:
+            if apart_in_every_slab(vertex_boxes, vertex, face_boxes, face, thickness):
+                return
             start = wp.matrix_from_rows(x0[vertex], x0[a], x0[b], x0[c])
             end = wp.matrix_from_rows(x1[vertex], x1[a], x1[b], x1[c])
             if not may_hit(VERTEX_FACE, start, end, thickness):
@@ -92,21 +137,26 @@ def _kernels():
     def vertex_face_by_vertex(
         bvh: wp.uint64, queries: wp.array(dtype=wp.int32), lowers: wp.array(dtype=wp.vec3),
         uppers: wp.array(dtype=wp.vec3), faces: wp.array2d(dtype=wp.int32), x0: wp.array(dtype=wp.vec3d),
-        x1: wp.array(dtype=wp.vec3d), thickness: wp.float64, prefilter: int, cloth_vertex_count: int,
-        capacity: int, count: wp.array(dtype=wp.int32), pairs: wp.array2d(dtype=wp.int32),
+        x1: wp.array(dtype=wp.vec3d), vertex_boxes: EndBoxes, face_boxes: EndBoxes, thickness: wp.float64,
+        prefilter: int, cloth_vertex_count: int, capacity: int, count: wp.array(dtype=wp.int32),
+        pairs: wp.array2d(dtype=wp.int32),
     ):
         vertex = queries[wp.tid()]
         query = wp.bvh_query_aabb(bvh, lowers[vertex], uppers[vertex])
         face = int(0)
         while wp.bvh_query_next(query, face):
-            keep_vertex_face(vertex, face, faces, x0, x1, thickness, prefilter, cloth_vertex_count, capacity, count, pairs)
+            keep_vertex_face(
+                vertex, face, faces, x0, x1, vertex_boxes, face_boxes, thickness, prefilter, cloth_vertex_count,
+                capacity, count, pairs,
+            )
 
     @wp.kernel(module="unique", enable_backward=False)
     def vertex_face_by_face(
         bvh: wp.uint64, queries: wp.array(dtype=wp.int32), lowers: wp.array(dtype=wp.vec3),
         uppers: wp.array(dtype=wp.vec3), faces: wp.array2d(dtype=wp.int32), skip_vertex: wp.array(dtype=wp.int32),
-        x0: wp.array(dtype=wp.vec3d), x1: wp.array(dtype=wp.vec3d), thickness: wp.float64, prefilter: int,
-        cloth_vertex_count: int, capacity: int, count: wp.array(dtype=wp.int32), pairs: wp.array2d(dtype=wp.int32),
+        x0: wp.array(dtype=wp.vec3d), x1: wp.array(dtype=wp.vec3d), vertex_boxes: EndBoxes, face_boxes: EndBoxes,
+        thickness: wp.float64, prefilter: int, cloth_vertex_count: int, capacity: int, count: wp.array(dtype=wp.int32),
+        pairs: wp.array2d(dtype=wp.int32),
     ):
         # the vertices flagged in skip_vertex are queried by vertex_face_by_vertex instead
         face = queries[wp.tid()]
@@ -114,14 +164,18 @@ def _kernels():
         vertex = int(0)
         while wp.bvh_query_next(query, vertex):
             if skip_vertex[vertex] == 0:
-                keep_vertex_face(vertex, face, faces, x0, x1, thickness, prefilter, cloth_vertex_count, capacity, count, pairs)
+                keep_vertex_face(
+                    vertex, face, faces, x0, x1, vertex_boxes, face_boxes, thickness, prefilter, cloth_vertex_count,
+                    capacity, count, pairs,
+                )
 
     @wp.kernel(module="unique", enable_backward=False)
     def edge_edge_by_edge(
         bvh: wp.uint64, queries: wp.array(dtype=wp.int32), lowers: wp.array(dtype=wp.vec3),
         uppers: wp.array(dtype=wp.vec3), edges: wp.array2d(dtype=wp.int32), queried: wp.array(dtype=wp.int32),
-        x0: wp.array(dtype=wp.vec3d), x1: wp.array(dtype=wp.vec3d), thickness: wp.float64, prefilter: int,
-        cloth_edge_count: int, capacity: int, count: wp.array(dtype=wp.int32), pairs: wp.array2d(dtype=wp.int32),
+        x0: wp.array(dtype=wp.vec3d), x1: wp.array(dtype=wp.vec3d), edge_boxes: EndBoxes, thickness: wp.float64,
+        prefilter: int, cloth_edge_count: int, capacity: int, count: wp.array(dtype=wp.int32),
+        pairs: wp.array2d(dtype=wp.int32),
     ):
         # a pair of two queried edges is kept by the query of its lower index only
         edge = queries[wp.tid()]
@@ -139,6 +193,8 @@ def _kernels():
             if a0 == b0 or a0 == b1 or a1 == b0 or a1 == b1:
                 continue
             if prefilter == 1:
+                if apart_in_every_slab(edge_boxes, edge, edge_boxes, other, thickness):
+                    continue
                 start = wp.matrix_from_rows(x0[a0], x0[a1], x0[b0], x0[b1])
                 end = wp.matrix_from_rows(x1[a0], x1[a1], x1[b0], x1[b1])
                 if not may_hit(EDGE_EDGE, start, end, thickness):
@@ -192,6 +248,64 @@ def swept_boxes(x0: torch.Tensor, x1: torch.Tensor, elements: torch.Tensor, thic
     return corners.amin(dim=1) - thickness, corners.amax(dim=1) + thickness
 
 
+def end_boxes(x0: torch.Tensor, x1: torch.Tensor, elements: torch.Tensor) -> EndBoxes:
+    """Each element's float64 boxes at the ends of the ``_TIME_SLABS`` sub-intervals of the
+    motion ``x0 → x1`` and its largest absolute coordinate (``EndBoxes``).
+
+    Args:
+        x0, x1: Start and end positions [m], float64 [N, 3] (contiguous).
+        elements: Vertex indices, int [M, k] (k = 1 for vertices).
+    """
+    count, device = elements.shape[0], x0.device
+    boxes = EndBoxes()
+    lower = torch.empty(count, _TIME_SLABS + 1, 3, dtype=torch.float64, device=device)
+    upper = torch.empty_like(lower)
+    scale = torch.empty(count, dtype=torch.float64, device=device)
+    boxes.lower = wp.from_torch(lower, dtype=wp.vec3d)
+    boxes.upper = wp.from_torch(upper, dtype=wp.vec3d)
+    boxes.scale = wp.from_torch(scale)
+    if count:
+        wp.launch(
+            _end_box_kernel(), dim=count,
+            inputs=[
+                wp.from_torch(x0, dtype=wp.vec3d), wp.from_torch(x1, dtype=wp.vec3d),
+                wp.from_torch(elements.to(torch.int32).contiguous()),
+            ],
+            outputs=[boxes], device=wp.device_from_torch(device),
+        )
+    return boxes
+
+
+@lru_cache(maxsize=None)
+def _end_box_kernel():
+    @wp.kernel(module="unique", enable_backward=False)
+    def end_box(
+        x0: wp.array(dtype=wp.vec3d), x1: wp.array(dtype=wp.vec3d), elements: wp.array2d(dtype=wp.int32),
+        boxes: EndBoxes,
+    ):
+        element = wp.tid()
+        scale = wp.float64(0.0)
+        for slab_end in range(_TIME_SLABS + 1):
+            # as the CCD's positions_at: exactly the end positions at t = 0 and t = 1
+            t = wp.float64(slab_end) / wp.float64(_TIME_SLABS)
+            first = elements[element, 0]
+            low = (wp.float64(1.0) - t) * x0[first] + t * x1[first]
+            high = low
+            for k in range(1, elements.shape[1]):
+                vertex = elements[element, k]
+                x = (wp.float64(1.0) - t) * x0[vertex] + t * x1[vertex]
+                low = wp.min(low, x)
+                high = wp.max(high, x)
+            boxes.lower[element, slab_end] = low
+            boxes.upper[element, slab_end] = high
+            if slab_end == 0 or slab_end == _TIME_SLABS:
+                scale = wp.max(scale, wp.max(wp.max(wp.abs(low[0]), wp.abs(low[1])), wp.abs(low[2])))
+                scale = wp.max(scale, wp.max(wp.max(wp.abs(high[0]), wp.abs(high[1])), wp.abs(high[2])))
+        boxes.scale[element] = scale
+
+    return end_box
+
+
 class _BoxTree:
     """A float32 BVH over boxes that keeps its buffers, so later calls refit instead of rebuild."""
 
@@ -219,6 +333,7 @@ class BroadPhase:
     def __init__(self, primitives: PrimitiveSet):
         self.primitives = primitives
         self._trees: dict[str, _BoxTree] = {}
+        self._last_found: dict[tuple[str, bool], int] = {}
         self._faces = wp.from_torch(primitives.faces.contiguous(), dtype=wp.int32)
         self._edges = wp.from_torch(primitives.edges.contiguous(), dtype=wp.int32)
 
@@ -299,11 +414,14 @@ class BroadPhase:
         device = x0.device
         extent = float(torch.cat([x0, x1_boxes]).abs().max()) if x0.numel() else 1.0
         margin = _ROUNDING_MARGIN * max(extent, 1.0) + thickness
-        vertex_index = torch.arange(x0.shape[0], device=device)[:, None]
+        vertex_index = torch.arange(x0.shape[0], dtype=torch.int32, device=device)[:, None]
         faces = self._fit("faces", swept_boxes(x0, x1_boxes, p.faces, margin))
         edges = self._fit("edges", swept_boxes(x0, x1_boxes, p.edges, margin))
         vertices = self._fit("vertices", swept_boxes(x0, x1_boxes, vertex_index, margin))
-        filter_args = [wp.from_torch(x0, dtype=wp.vec3d), wp.from_torch(x1, dtype=wp.vec3d), float(thickness), int(prefilter)]
+        x_args = [wp.from_torch(x0, dtype=wp.vec3d), wp.from_torch(x1, dtype=wp.vec3d)]
+        face_boxes, edge_boxes, vertex_boxes = (end_boxes(x0, x1, e) for e in (p.faces, p.edges, vertex_index))
+        vf_filter = [*x_args, vertex_boxes, face_boxes, float(thickness), int(prefilter)]
+        ee_filter = [*x_args, edge_boxes, float(thickness), int(prefilter)]
         edge_count = p.edges.shape[0]
         if moved is None:
             vertex_queries = torch.arange(x0.shape[0], dtype=torch.int32, device=device)
@@ -312,26 +430,36 @@ class BroadPhase:
             moved = moved.to(device=device, dtype=torch.bool)
             vertex_queries = _indices(moved)
             edge_queried = moved[p.edges.long()].any(1)
-        per_query = 1 if prefilter else 4  # expected pairs per query, for the first output size
-        vertex_face = _run_query(
-            by_vertex, faces.bvh, vertex_queries, vertices.lower_array, vertices.upper_array, self._faces,
-            filter_args, p.cloth_vertex_count, per_query * vertex_queries.shape[0], device,
+        vertex_face = self._query(
+            by_vertex, prefilter, faces.bvh, vertex_queries, vertices, self._faces, vf_filter, p.cloth_vertex_count,
         )
         if moved is not None:
             face_queries = _indices(moved[p.faces.long()].any(1))
-            from_faces = _run_query(
-                by_face, vertices.bvh, face_queries, faces.lower_array, faces.upper_array, self._faces,
-                [wp.from_torch(moved.to(torch.int32)), *filter_args], p.cloth_vertex_count,
-                per_query * face_queries.shape[0], device,
+            from_faces = self._query(
+                by_face, prefilter, vertices.bvh, face_queries, faces, self._faces,
+                [wp.from_torch(moved.to(torch.int32)), *vf_filter], p.cloth_vertex_count,
             )
             vertex_face = torch.cat([vertex_face, from_faces])
-        edge_queries = _indices(edge_queried)
-        edge_edge = _run_query(
-            by_edge, edges.bvh, edge_queries, edges.lower_array, edges.upper_array, self._edges,
-            [wp.from_torch(edge_queried.to(torch.int32)), *filter_args], p.cloth_edge_count,
-            per_query * edge_queries.shape[0], device,
+        edge_edge = self._query(
+            by_edge, prefilter, edges.bvh, _indices(edge_queried), edges, self._edges,
+            [wp.from_torch(edge_queried.to(torch.int32)), *ee_filter], p.cloth_edge_count,
         )
         return vertex_face, edge_edge
+
+    def _query(
+        self, kernel, prefilter: bool, bvh: wp.Bvh, queries: torch.Tensor, boxes: "_BoxTree", elements: wp.array,
+        extra: list, limit: int,
+    ) -> torch.Tensor:
+        """``_run_query`` with the query boxes of ``boxes`` and a first output capacity from what
+        the same kernel found on its last call (so it rarely has to run twice)."""
+        key = (kernel.key, prefilter)
+        expected = (1 if prefilter else 4) * queries.shape[0]
+        hint = max(expected, _CAPACITY_GROWTH * self._last_found.get(key, 0))
+        pairs = _run_query(
+            kernel, bvh, queries, boxes.lower_array, boxes.upper_array, elements, extra, limit, hint, queries.device,
+        )
+        self._last_found[key] = pairs.shape[0]
+        return pairs
 
     def _fit(self, name: str, box: tuple[torch.Tensor, torch.Tensor]) -> _BoxTree:
         tree = self._trees.get(name)
