@@ -187,6 +187,16 @@ def ccd_kernels(dtype: torch.dtype) -> CCDKernels:
         return positive
 
     @wp.func
+    def rescaled(c: vec7, degree: int, end: scalar):
+        """Coefficients of p(s · end) in s (so [0, 1] in s is [0, end] in t)."""
+        scaled = vec7()
+        power = scalar(1.0)
+        for k in range(degree + 1):
+            scaled[k] = c[k] * power
+            power = power * end
+        return scaled
+
+    @wp.func
     def square_quadratic(q0: vec3, q1: vec3, q2: vec3):
         """Coefficients of |q0 + t q1 + t² q2|² (degree 4)."""
         m = vec7()
@@ -345,9 +355,13 @@ def ccd_kernels(dtype: torch.dtype) -> CCDKernels:
     @wp.func
     def feature_candidates(
         kind: int, feature: int, degree: int, x0: mat43, x1: mat43, du: vec3, dv: vec3, dw: vec3,
-        delta: scalar,
+        delta: scalar, end: scalar,
     ):
-        """All roots in [0, 1] of g and of its derivatives (each level isolated by the next)."""
+        """All roots in [0, end] of g and of its derivatives (each level isolated by the next).
+
+        Each level is monotone between consecutive roots of the level below, so its roots in
+        [0, end] are isolated by that level's roots inside (0, end) and the end points alone:
+        roots after ``end`` (a contact already found, ``ccd``) are never needed."""
         candidates = vec_cand()
         count = int(0)
         critical = vec7()  # sorted interior roots of the level below (the derivative)
@@ -359,7 +373,7 @@ def ccd_kernels(dtype: torch.dtype) -> CCDKernels:
             lo = scalar(0.0)
             f_lo, newton = level_value(kind, feature, order, x0, x1, du, dv, dw, delta, lo)
             for i in range(critical_count + 1):
-                hi = scalar(1.0)
+                hi = end
                 if i < critical_count:
                     hi = critical[i]
                 f_hi, newton = level_value(kind, feature, order, x0, x1, du, dv, dw, delta, hi)
@@ -374,7 +388,7 @@ def ccd_kernels(dtype: torch.dtype) -> CCDKernels:
             for i in range(root_count):
                 candidates[count] = roots[i]
                 count += 1
-                if roots[i] > scalar(0.0) and roots[i] < scalar(1.0):
+                if roots[i] > scalar(0.0) and roots[i] < end:
                     critical[critical_count] = roots[i]
                     critical_count += 1
         return candidates, count
@@ -575,7 +589,12 @@ def ccd_kernels(dtype: torch.dtype) -> CCDKernels:
                     continue
             elif certainly_positive(c, degree, margin):
                 continue
-            candidates, count = feature_candidates(kind, feature, degree, x0, x1, ub - ua, vb - va, wb - wa, delta)
+            # after a contact at best only an earlier one matters: search [0, best] alone, and
+            # skip the feature if g is certified positive there (g(s · best) in s on [0, 1])
+            end = wp.min(best, scalar(1.0))
+            if end < scalar(1.0) and certainly_positive(rescaled(c, degree, end), degree, margin):
+                continue
+            candidates, count = feature_candidates(kind, feature, degree, x0, x1, ub - ua, vb - va, wb - wa, delta, end)
             best = earliest_hit(kind, x0, x1, candidates, count, best, limit)
         if best > scalar(1.0) and not apart:
             d1, w1 = proximity_at(kind, x1)
