@@ -9,14 +9,15 @@ import numpy as np
 import pytest
 import torch
 
-from clothgrad.collision.broadphase import BroadPhase, PrimitiveSet, swept_boxes
-from clothgrad.collision.ccd import ccd_edge_edge_detailed, ccd_vertex_face_detailed
+from clothgrad.collision.broadphase import _TIME_SLABS, BroadPhase, PrimitiveSet, end_boxes, swept_boxes
+from clothgrad.collision.ccd import ccd_edge_edge_detailed, ccd_may_hit, ccd_vertex_face_detailed
 from clothgrad.collision.detect import ImpactDetector
 from clothgrad.collision.proximity import edge_edge as edge_edge_distance
 from clothgrad.collision.proximity import point_triangle
 from clothgrad.mesh import build_topology, grid_mesh
 
 F64 = torch.float64
+DETAILED = {"vf": ccd_vertex_face_detailed, "ee": ccd_edge_edge_detailed}
 
 
 def scene(seed: int = 0):
@@ -154,6 +155,63 @@ def test_impact_candidates_contain_every_ccd_hit(seed):
     admissible_vf, admissible_ee = (set(map(tuple, p.tolist())) for p in admissible_pairs(primitives))
     assert {tuple(p) for p in vertex_face.tolist()} <= admissible_vf
     assert {tuple(p) for p in edge_edge.tolist()} <= admissible_ee
+
+
+def test_end_boxes_are_the_boxes_of_the_interpolated_positions():
+    """end_boxes holds each face's box at the slab ends (exactly the positions at t = 0 and 1)
+    and its largest absolute coordinate over both ends."""
+    primitives, x0, x1 = scene(6)
+    faces = primitives.faces.long()
+    boxes = end_boxes(x0, x1, faces)
+    lower, upper, scale = (torch.as_tensor(a.numpy()) for a in (boxes.lower, boxes.upper, boxes.scale))
+    for slab_end in range(_TIME_SLABS + 1):
+        t = slab_end / _TIME_SLABS
+        corners = ((1 - t) * x0 + t * x1)[faces]
+        torch.testing.assert_close(lower[:, slab_end], corners.amin(1), rtol=0, atol=1e-15)
+        torch.testing.assert_close(upper[:, slab_end], corners.amax(1), rtol=0, atol=1e-15)
+    assert torch.equal(lower[:, 0], x0[faces].amin(1)) and torch.equal(upper[:, -1], x1[faces].amax(1))
+    assert torch.equal(scale, torch.maximum(x0[faces].abs().amax((1, 2)), x1[faces].abs().amax((1, 2))))
+
+
+def pyramid_motion(resolution: int = 16):
+    """The pyramid scene's primitives and its crumpled cloth falling 5 cm with 1 cm of random
+    relative motion onto the (static) pyramid: start and end positions [N, 3]."""
+    import warnings
+
+    from clothgrad import Simulator, load_scene
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = Simulator(load_scene("pyramid", resolution=resolution), initial_intersections="warn")
+    cloth = sim.initial_state().x.detach().double()
+    g = torch.Generator().manual_seed(0)
+    end = cloth + torch.tensor([0.0, 0.0, -0.05], dtype=F64) + 0.01 * torch.randn(cloth.shape, generator=g, dtype=F64)
+    obstacle = sim.obstacle_vertices(0).detach().double()
+    return sim.model.primitives, torch.cat([cloth, obstacle]), torch.cat([end, obstacle])
+
+
+@pytest.mark.parametrize("case", ["random", "pyramid"])
+def test_slab_separation_drops_only_pairs_the_ccd_misses(case):
+    """The end-box separation test in the traversal keeps a subset of the pairs the CCD
+    prefilter keeps among all box candidates, and every pair of those the full CCD hits: on
+    random crumpled cloths and on the falling crumpled pyramid cloth."""
+    motions = [scene(seed) for seed in (0, 1, 2)] if case == "random" else [pyramid_motion()]
+    for primitives, x0, x1 in motions:
+        thickness = 0.01 if case == "random" else 5e-4
+        faces, edges = primitives.faces.long(), primitives.edges.long()
+        kept = BroadPhase(primitives).impact_candidates(x0, x1, thickness)
+        every = BroadPhase(primitives).candidate_pairs(x0, x1, thickness)
+        for kind, found, pairs in zip(("vf", "ee"), kept, every):
+            vertices = (
+                torch.cat([pairs[:, :1], faces[pairs[:, 1]]], 1) if kind == "vf"
+                else torch.cat([edges[pairs[:, 0]], edges[pairs[:, 1]]], 1)
+            )
+            prefiltered = ccd_may_hit(x0[vertices], x1[vertices], kind, thickness=thickness)
+            hit = DETAILED[kind](x0[vertices], x1[vertices], thickness=thickness).hit
+            found_set = {tuple(p) for p in found.tolist()}
+            assert found_set <= {tuple(p) for p in pairs[prefiltered].tolist()}
+            assert {tuple(p) for p in pairs[hit].tolist()} <= found_set
+            assert hit.any()
 
 
 def test_impact_candidates_with_moved_mask_are_the_pairs_touching_it():

@@ -404,6 +404,24 @@ def test_random_misses_agree_with_reference(kind):
     assert float((t[both] - t_ref[both]).abs().max()) < 1e-8
 
 
+@pytest.mark.parametrize("kind", ["vf", "ee"])
+def test_first_contact_through_a_vertex_or_edge_feature_matches_reference(kind):
+    """Where the first contact is of a point, edge or endpoint feature (searched after the face /
+    lines feature, on [0, its contact] only), t still matches dense sampling to 1e-8."""
+    g = torch.Generator().manual_seed(4)
+    x0 = torch.rand(300, 4, 3, generator=g, dtype=F64)
+    x1 = x0 + 0.3 * torch.randn(300, 4, 3, generator=g, dtype=F64)
+    thickness = 0.05
+    result = DETAILED[kind](x0, x1, thickness=thickness)
+    t_ref = reference_first_time(x0, x1, kind, thickness)
+    # a closest point on the boundary of the triangle or of a segment: a later feature's contact
+    bounds = result.weights[:, 1:] if kind == "vf" else torch.stack([result.weights[:, 1], -result.weights[:, 3]], 1)
+    boundary = result.hit & ((bounds == 0) | (bounds.abs() == 1)).any(1) & (result.t > 0)
+    both = boundary & ~torch.isnan(t_ref)
+    assert int(both.sum()) >= 5
+    assert float((result.t[both] - t_ref[both]).abs().max()) < 1e-8
+
+
 # ---- conservative prefilter ---------------------------------------------------------------
 
 
