@@ -355,13 +355,9 @@ def ccd_kernels(dtype: torch.dtype) -> CCDKernels:
     @wp.func
     def feature_candidates(
         kind: int, feature: int, degree: int, x0: mat43, x1: mat43, du: vec3, dv: vec3, dw: vec3,
-        delta: scalar, end: scalar,
+        delta: scalar,
     ):
-        """All roots in [0, end] of g and of its derivatives (each level isolated by the next).
-
-        Each level is monotone between consecutive roots of the level below, so its roots in
-        [0, end] are isolated by that level's roots inside (0, end) and the end points alone:
-        roots after ``end`` (a contact already found, ``ccd``) are never needed."""
+        """All roots in [0, 1] of g and of its derivatives (each level isolated by the next)."""
         candidates = vec_cand()
         count = int(0)
         critical = vec7()  # sorted interior roots of the level below (the derivative)
@@ -373,7 +369,7 @@ def ccd_kernels(dtype: torch.dtype) -> CCDKernels:
             lo = scalar(0.0)
             f_lo, newton = level_value(kind, feature, order, x0, x1, du, dv, dw, delta, lo)
             for i in range(critical_count + 1):
-                hi = end
+                hi = scalar(1.0)
                 if i < critical_count:
                     hi = critical[i]
                 f_hi, newton = level_value(kind, feature, order, x0, x1, du, dv, dw, delta, hi)
@@ -388,7 +384,7 @@ def ccd_kernels(dtype: torch.dtype) -> CCDKernels:
             for i in range(root_count):
                 candidates[count] = roots[i]
                 count += 1
-                if roots[i] > scalar(0.0) and roots[i] < end:
+                if roots[i] > scalar(0.0) and roots[i] < scalar(1.0):
                     critical[critical_count] = roots[i]
                     critical_count += 1
         return candidates, count
@@ -589,12 +585,12 @@ def ccd_kernels(dtype: torch.dtype) -> CCDKernels:
                     continue
             elif certainly_positive(c, degree, margin):
                 continue
-            # after a contact at best only an earlier one matters: search [0, best] alone, and
-            # skip the feature if g is certified positive there (g(s · best) in s on [0, 1])
-            end = wp.min(best, scalar(1.0))
-            if end < scalar(1.0) and certainly_positive(rescaled(c, degree, end), degree, margin):
+            # after a contact at best only an earlier one matters: skip the feature if g is
+            # certified positive on [0, best] (g(s · best) in s on [0, 1]); otherwise its roots
+            # are searched on all of [0, 1], so each root is the one found without the skip
+            if best < scalar(1.0) and certainly_positive(rescaled(c, degree, best), degree, margin):
                 continue
-            candidates, count = feature_candidates(kind, feature, degree, x0, x1, ub - ua, vb - va, wb - wa, delta, end)
+            candidates, count = feature_candidates(kind, feature, degree, x0, x1, ub - ua, vb - va, wb - wa, delta)
             best = earliest_hit(kind, x0, x1, candidates, count, best, limit)
         if best > scalar(1.0) and not apart:
             d1, w1 = proximity_at(kind, x1)
