@@ -20,8 +20,9 @@ are roots of some derivative of ``g``: every root of every derivative in ``[0, 1
 candidate too, as are ``t = 0`` and ``t = 1``. Each candidate is accepted iff the distance of
 the closed primitives there is at most ``δ + tol``, ``tol`` a relative rounding tolerance; the
 earliest accepted candidate is the impact time. A feature whose polynomial is certified
-positive on ``[0, 1]`` (all Bernstein coefficients above a rounding margin) is skipped; with
-``δ = 0`` a sign-definite coplanarity cubic proves a miss at once.
+positive on ``[0, 1]`` (all Bernstein coefficients above a rounding margin) is skipped, and so is
+one certified positive on ``[0, t]`` once a candidate at ``t`` was accepted (its roots could only
+come later); with ``δ = 0`` a sign-definite coplanarity cubic proves a miss at once.
 
 The prefilter ``may_hit`` is a cheap conservative test run before the full CCD (by the detector,
 inside its broad-phase traversal): it returns False only when a lower bound of ``D(t)`` over the

@@ -333,7 +333,7 @@ class BroadPhase:
     def __init__(self, primitives: PrimitiveSet):
         self.primitives = primitives
         self._trees: dict[str, _BoxTree] = {}
-        self._last_found: dict[tuple[str, bool], int] = {}
+        self._last_found: dict[tuple[str, bool, float], int] = {}
         self._faces = wp.from_torch(primitives.faces.contiguous(), dtype=wp.int32)
         self._edges = wp.from_torch(primitives.edges.contiguous(), dtype=wp.int32)
 
@@ -430,30 +430,32 @@ class BroadPhase:
             moved = moved.to(device=device, dtype=torch.bool)
             vertex_queries = _indices(moved)
             edge_queried = moved[p.edges.long()].any(1)
+        purpose = (prefilter, float(thickness))
         vertex_face = self._query(
-            by_vertex, prefilter, faces.bvh, vertex_queries, vertices, self._faces, vf_filter, p.cloth_vertex_count,
+            by_vertex, purpose, faces.bvh, vertex_queries, vertices, self._faces, vf_filter, p.cloth_vertex_count,
         )
         if moved is not None:
             face_queries = _indices(moved[p.faces.long()].any(1))
             from_faces = self._query(
-                by_face, prefilter, vertices.bvh, face_queries, faces, self._faces,
+                by_face, purpose, vertices.bvh, face_queries, faces, self._faces,
                 [wp.from_torch(moved.to(torch.int32)), *vf_filter], p.cloth_vertex_count,
             )
             vertex_face = torch.cat([vertex_face, from_faces])
         edge_edge = self._query(
-            by_edge, prefilter, edges.bvh, _indices(edge_queried), edges, self._edges,
+            by_edge, purpose, edges.bvh, _indices(edge_queried), edges, self._edges,
             [wp.from_torch(edge_queried.to(torch.int32)), *ee_filter], p.cloth_edge_count,
         )
         return vertex_face, edge_edge
 
     def _query(
-        self, kernel, prefilter: bool, bvh: wp.Bvh, queries: torch.Tensor, boxes: "_BoxTree", elements: wp.array,
-        extra: list, limit: int,
+        self, kernel, purpose: tuple[bool, float], bvh: wp.Bvh, queries: torch.Tensor, boxes: "_BoxTree",
+        elements: wp.array, extra: list, limit: int,
     ) -> torch.Tensor:
         """``_run_query`` with the query boxes of ``boxes`` and a first output capacity from what
-        the same kernel found on its last call (so it rarely has to run twice)."""
-        key = (kernel.key, prefilter)
-        expected = (1 if prefilter else 4) * queries.shape[0]
+        the same kernel found on its last call for the same ``purpose`` (prefilter on or off,
+        thickness), so it rarely has to run twice."""
+        key = (kernel.key, *purpose)
+        expected = (1 if purpose[0] else 4) * queries.shape[0]
         hint = max(expected, _CAPACITY_GROWTH * self._last_found.get(key, 0))
         pairs = _run_query(
             kernel, bvh, queries, boxes.lower_array, boxes.upper_array, elements, extra, limit, hint, queries.device,
