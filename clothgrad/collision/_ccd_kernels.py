@@ -20,8 +20,9 @@ are roots of some derivative of ``g``: every root of every derivative in ``[0, 1
 candidate too, as are ``t = 0`` and ``t = 1``. Each candidate is accepted iff the distance of
 the closed primitives there is at most ``δ + tol``, ``tol`` a relative rounding tolerance; the
 earliest accepted candidate is the impact time. A feature whose polynomial is certified
-positive on ``[0, 1]`` (all Bernstein coefficients above a rounding margin) is skipped; with
-``δ = 0`` a sign-definite coplanarity cubic proves a miss at once.
+positive on ``[0, 1]`` (all Bernstein coefficients above a rounding margin) is skipped, and so is
+one certified positive on ``[0, t]`` once a candidate at ``t`` was accepted (its roots could only
+come later); with ``δ = 0`` a sign-definite coplanarity cubic proves a miss at once.
 
 The prefilter ``may_hit`` is a cheap conservative test run before the full CCD (by the detector,
 inside its broad-phase traversal): it returns False only when a lower bound of ``D(t)`` over the
@@ -185,6 +186,16 @@ def ccd_kernels(dtype: torch.dtype) -> CCDKernels:
             if a[i] <= margin:
                 positive = False
         return positive
+
+    @wp.func
+    def rescaled(c: vec7, degree: int, end: scalar):
+        """Coefficients of p(s · end) in s (so [0, 1] in s is [0, end] in t)."""
+        scaled = vec7()
+        power = scalar(1.0)
+        for k in range(degree + 1):
+            scaled[k] = c[k] * power
+            power = power * end
+        return scaled
 
     @wp.func
     def square_quadratic(q0: vec3, q1: vec3, q2: vec3):
@@ -574,6 +585,11 @@ def ccd_kernels(dtype: torch.dtype) -> CCDKernels:
                     apart = True
                     continue
             elif certainly_positive(c, degree, margin):
+                continue
+            # after a contact at best only an earlier one matters: skip the feature if g is
+            # certified positive on [0, best] (g(s · best) in s on [0, 1]); otherwise its roots
+            # are searched on all of [0, 1], so each root is the one found without the skip
+            if best < scalar(1.0) and certainly_positive(rescaled(c, degree, best), degree, margin):
                 continue
             candidates, count = feature_candidates(kind, feature, degree, x0, x1, ub - ua, vb - va, wb - wa, delta)
             best = earliest_hit(kind, x0, x1, candidates, count, best, limit)
