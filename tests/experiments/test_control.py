@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from clothgrad.experiments.control import BasketTask, TaskSettings
-from clothgrad.experiments.control.fc_policy import FCPolicy, train_fc_policy
+from clothgrad.experiments.control.fc_policy import FCPolicy, force_space_step, make_policy, train_fc_policy
 from clothgrad.experiments.control.open_loop import optimize_controls
 from clothgrad.experiments.control.point_mass import point_mass_forces
 from clothgrad.experiments.control.task import CORNER_NODES
@@ -103,16 +103,21 @@ def test_open_loop_loss_decreases():
     assert result.error == min(e for _, e in result.curve)
 
 
+def _free_flight(task: BasketTask) -> BasketTask:
+    """The task without obstacles, collisions or repulsion: contact-free flight."""
+    import dataclasses
+
+    scene = task.sim.scene
+    task.sim = type(task.sim)(dataclasses.replace(scene, obstacles=(), disable=scene.disable | {"proximity", "collision"}))
+    return task
+
+
 def test_free_flight_step_is_the_gauss_newton_step():
     """In contact-free flight (collisions off, no table) one gradient step with the physics step
     size puts the final centre of mass on the target: the loss drops by > 1e6×."""
-    import dataclasses
-
     from clothgrad.experiments.control.open_loop import free_flight_step, hover_controls
 
-    task = BasketTask(TaskSettings(horizon_steps=30, control_steps=30, interval_steps=10, checkpoint_every=None))
-    scene = task.sim.scene
-    task.sim = type(task.sim)(dataclasses.replace(scene, obstacles=(), disable=scene.disable | {"proximity", "collision"}))
+    task = _free_flight(BasketTask(TaskSettings(horizon_steps=30, control_steps=30, interval_steps=10, checkpoint_every=None)))
     controls = (hover_controls(task) + 0.3).requires_grad_(True)
     loss = task.loss(task.rollout_open_loop(controls))
     (gradient,) = torch.autograd.grad(loss, controls)
@@ -121,13 +126,71 @@ def test_free_flight_step_is_the_gauss_newton_step():
     assert float(after) < 1e-6 * float(loss.detach())
 
 
+def test_initial_policy_is_the_weight_carrying_constant(contact_task: BasketTask):
+    """The FC policy starts as the constant force that carries the cloth's weight (a quarter on
+    each corner), whatever the state: zero output weights, the hover forces as output bias."""
+    from clothgrad.experiments.control.open_loop import hover_controls
+
+    policy = make_policy(contact_task)
+    observations = torch.randn(5, 6 * 81, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    forces = policy(observations)
+    assert forces.shape == (5, 4, 3)
+    assert torch.equal(forces, hover_controls(contact_task)[0].expand(5, 4, 3))
+
+
+def test_tangent_kernel_equals_the_jacobian_product_of_autograd(contact_task: BasketTask):
+    """The closed-form ``J Jᵀ`` of the FC policy equals J Jᵀ with J from torch.func.jacrev
+    (float64, to round-off), at states where some hidden units are off."""
+    torch.manual_seed(4)
+    policy = FCPolicy(5, contact_task.target, hidden=16)
+    observations = torch.randn(3, 6 * 5, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
+    params = {name: p.detach() for name, p in policy.named_parameters()}
+    jacobians = torch.func.jacrev(lambda values: torch.func.functional_call(policy, values, (observations,)))(params)
+    jacobian = torch.cat([jacobians[name].reshape(36, -1) for name in params], dim=1)
+    expected = jacobian @ jacobian.T
+    kernel = policy.tangent_kernel(observations)
+    assert 0 < float((policy.network[0](observations) > 0).double().mean()) < 1
+    assert torch.allclose(kernel, expected, rtol=1e-12, atol=1e-12 * float(expected.abs().max()))
+
+
+def test_force_space_step_moves_the_forces_at_the_visited_states_by_the_wanted_change(contact_task: BasketTask):
+    """The Levenberg-Marquardt step realizes the wanted force change at the given observations:
+    exactly (to the damping) from the initial policy, whose forces are affine in the only
+    parameters with a non-zero Jacobian (the output layer); to second order in the change from
+    a random policy."""
+    generator = torch.Generator().manual_seed(1)
+    observations = torch.randn(6, 6 * 81, dtype=torch.float64, generator=generator)
+    change = 1e-4 * torch.randn(6, 4, 3, dtype=torch.float64, generator=generator)
+    policy = make_policy(contact_task)
+    assert force_space_step(policy, observations, change, damping=1e-10) < 1e-6
+    torch.manual_seed(2)
+    random_policy = FCPolicy(81, contact_task.target)
+    before = random_policy(observations).detach()
+    residual = force_space_step(random_policy, observations, change, damping=1e-10)
+    assert residual < 1e-2
+    assert torch.allclose(random_policy(observations).detach() - before, change, rtol=0, atol=1e-2 * float(change.abs().max()))
+
+
+def test_fc_training_steps_are_scaled_like_the_gauss_newton_step_in_free_flight():
+    """In contact-free flight, three force-space steps of the policy from a constant force that
+    misses (loss 9.4 m²) lower the loss at every step and by > 1000× in all: the step size of
+    the open-loop method, applied to the policy's forces, is the right scale for it too."""
+    task = _free_flight(BasketTask(TaskSettings(horizon_steps=30, control_steps=30, interval_steps=10,
+                                                policy_interval_steps=10, checkpoint_every=None)))
+    result = train_fc_policy(task, budget=4, step_limit=1e3, success_error=0.0, progress=False)
+    losses = result.details["losses"]
+    assert losses[0] > 1
+    assert losses[3] < losses[2] < losses[1] < losses[0]
+    assert losses[3] < 1e-3 * losses[0]
+
+
 def test_fc_policy_parameters_receive_finite_nonzero_gradients(contact_task: BasketTask):
     """Backpropagating the final loss through a rollout with the FC policy in the loop gives every
     parameter tensor a finite, non-zero gradient."""
     torch.manual_seed(0)
-    policy = FCPolicy(contact_task.sim.num_vertices, contact_task.target).double()
+    policy = FCPolicy(contact_task.sim.num_vertices, contact_task.target)
     assert [tuple(p.shape) for p in policy.parameters()] == [(200, 486), (200,), (12, 200), (12,)]
-    positions = contact_task.rollout_closed_loop(lambda step, state: policy(state.x, state.v))
+    positions = contact_task.rollout_closed_loop(lambda step, state: policy(policy.observe(state.x, state.v)))
     contact_task.loss(positions).backward()
     for name, parameter in policy.named_parameters():
         assert parameter.grad is not None, name
@@ -141,6 +204,8 @@ def test_fc_training_reports_samples_and_curve(contact_task: BasketTask):
     assert [s for s, _ in result.curve] == [1, 2]
     assert result.simulated_steps == 2 * 9 and result.env_steps == 2 * 3
     assert result.positions.shape == (10, 81, 3)
+    assert len(result.details["losses"]) == 2 and len(result.details["fit_residuals"]) == 2
+    assert torch.tensor(result.details["forces"]).shape == (3, 4, 3)
 
 
 def test_cli_quick_run_writes_the_documented_json(tmp_path: Path):

@@ -1,12 +1,42 @@
 """Method "ours + FC" of Table 3: a two-layer fully-connected policy in the simulation loop,
 trained by backpropagation through the whole rollout.
 
-The policy is the original work's shape, Linear(486, 200) → ReLU → Linear(200, 12): the 81
-nodes' positions (relative to the target) and velocities in, the four corners' forces out. It
-starts as the open-loop method does, carrying the cloth's weight: the output bias holds the
-gravity-compensating corner forces and the output weights start 100× smaller than PyTorch's
-default, so the first policy is nearly that constant. Adam trains it on the final loss; the
-gradient's norm is clipped to 1 before each step (contacts make it locally huge).
+**The policy** is the original work's shape, Linear(486, 200) → ReLU → Linear(200, 12): the 81
+nodes' positions and velocities in, the four corners' forces [N] out, queried every policy
+interval (0.1 s) of the control window and held in between.
+
+**Observation.** Positions enter relative to the target and divided by the start's distance to
+it (4.32 m); velocities divided by that distance per control window (4.32 m / 3 s): both are
+O(1) over the task, so that the network's kernel tells the visited states apart. (Raw metres
+and m/s work too, but a unit change of the weights then means very different forces at rest on
+the table and in flight.)
+
+**Initialization.** The output bias holds the weight-carrying corner forces (a quarter of the
+cloth's weight on each corner, the open-loop method's start) and the output weights are zero:
+the first policy is that constant, and it knows nothing of any solution. The hidden layer keeps
+PyTorch's default (seeded) initialization. From rest on the table a zero force would leave the
+gradient almost zero (the table holds the cloth and friction makes it crawl).
+
+**Training: a Gauss–Newton step in the space of the policy's forces.** One sample is one rollout
+with the policy in the loop and one backward pass through all of it, which gives the gradient
+``g_q = ∂L/∂F_q`` of the final loss with respect to the forces the policy put out at each query
+q (read off a zero offset added to them; it includes the effect of those forces on later
+observations), and ``∂L/∂θ = Σ_q J_qᵀ g_q`` with ``J_q = ∂F_q/∂θ`` at the visited state. Plain
+gradient steps on θ (Adam, lr 1e-3, norm clipping: 104.5 % after 20 samples) move the forces by
+arbitrary amounts: the loss has three regimes (on the table L ≈ 9 m², missing the basket and
+falling freely L ≈ 3000 m², in it L ≈ 0) and its gradient spans nine orders of magnitude. So
+the step is chosen where the open-loop method chooses it, in force space: the policy's forces
+at the visited states should change by the open-loop method's step for forces held over one
+policy interval, ``ΔF_q = −clip(s g_q, ±step_limit)`` with ``s`` the Gauss–Newton step size of
+contact-free flight (:func:`~clothgrad.experiments.control.open_loop.free_flight_step`), and
+the parameters take the smallest change that produces it to first order,
+
+    Δθ = Jᵀ (J Jᵀ + μ I)⁻¹ ΔF,   J = [J_1; …; J_Q]  ([12 Q, P]),  μ = damping · mean diag(J Jᵀ),
+
+the Levenberg–Marquardt step of fitting the network to the improved forces (``J Jᵀ`` is the
+network's tangent kernel on the visited states). A policy made only of its output bias would
+get ``Δb = mean_q ΔF_q``: the open-loop method with one interval. The gradient is the true
+gradient of the whole rollout; the physics enters only through the step size.
 """
 
 from __future__ import annotations
@@ -17,7 +47,8 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from clothgrad.experiments.control.open_loop import hover_controls
+from clothgrad import State
+from clothgrad.experiments.control.open_loop import free_flight_step, hover_controls
 from clothgrad.experiments.control.task import CORNER_NODES, BasketTask, MethodResult
 
 
@@ -27,82 +58,182 @@ class FCPolicy(nn.Module):
     Args:
         vertex_count: Number of cloth nodes V (input size 6 V).
         target: Target position [m], [3]; positions enter relative to it.
+        position_scale: Length [m] that positions (relative to the target) are divided by.
+        velocity_scale: Speed [m/s] that velocities are divided by.
+        initial_forces: Corner forces [N], [4, 3], of the initial (constant) policy: the output
+            bias; the output weights start at zero. None: PyTorch's default initialization.
         hidden: Hidden layer width.
-        force_scale: Force [N] of a unit network output.
+
+    The parameters have the target's dtype.
     """
 
     def __init__(
-        self, vertex_count: int, target: torch.Tensor, *, hidden: int = 200, force_scale: float = 1.0,
-        initial_forces: torch.Tensor | None = None,
+        self, vertex_count: int, target: torch.Tensor, *, position_scale: float = 1.0, velocity_scale: float = 1.0,
+        initial_forces: torch.Tensor | None = None, hidden: int = 200,
     ):
         super().__init__()
+        if not (position_scale > 0 and velocity_scale > 0):
+            raise ValueError(f"scales must be positive, got {position_scale} m and {velocity_scale} m/s")
+        dtype = target.dtype
         self.network = nn.Sequential(
-            nn.Linear(6 * vertex_count, hidden), nn.ReLU(), nn.Linear(hidden, 3 * len(CORNER_NODES))
+            nn.Linear(6 * vertex_count, hidden, dtype=dtype), nn.ReLU(),
+            nn.Linear(hidden, 3 * len(CORNER_NODES), dtype=dtype),
         )
         self.register_buffer("target", target.detach().clone())
-        self.force_scale = float(force_scale)
+        self.position_scale, self.velocity_scale = float(position_scale), float(velocity_scale)
         if initial_forces is not None:
             output = self.network[-1]
             with torch.no_grad():
-                output.weight.mul_(0.01)
-                output.bias.copy_(initial_forces.reshape(-1) / self.force_scale)
+                output.weight.zero_()
+                output.bias.copy_(initial_forces.reshape(-1))
 
-    def forward(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        """Corner forces [N], [4, 3], for positions x and velocities v [V, 3]."""
-        features = torch.cat([(x - self.target).reshape(-1), v.reshape(-1)])
-        return self.force_scale * self.network(features).reshape(len(CORNER_NODES), 3)
+    def observe(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """The network's input [6 V] for positions x [m] and velocities v [m/s], [V, 3]."""
+        return torch.cat([((x - self.target) / self.position_scale).reshape(-1), (v / self.velocity_scale).reshape(-1)])
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        """Corner forces [N], [..., 4, 3], for observations [..., 6 V] (:meth:`observe`)."""
+        return self.network(observation).reshape(*observation.shape[:-1], len(CORNER_NODES), 3)
+
+    def tangent_kernel(self, observations: torch.Tensor) -> torch.Tensor:
+        """``J Jᵀ`` [12 Q, 12 Q] at observations [Q, 6 V], J = ∂(outputs [Q, 12])/∂(all parameters).
+
+        In closed form for F = W₂ h + b₂, h = relu(z), z = W₁ o + b₁: ∂F_i/∂(W₂, b₂) = e_i (h, 1)
+        and ∂F_i/∂(W₁, b₁) = (W₂[i] ⊙ relu'(z)) (o, 1), so entry ((q, i), (p, j)) is
+        ``δ_ij (h_q·h_p + 1) + (W₂[i] ⊙ a_q)·(W₂[j] ⊙ a_p) (o_q·o_p + 1)``, a = relu'(z).
+        """
+        first, _, last = self.network
+        pre = first(observations).detach()
+        hidden, active = pre.clamp_min(0), (pre > 0).to(pre.dtype)
+        outputs = last.out_features
+        output_layer = torch.kron(hidden @ hidden.T + 1, torch.eye(outputs, dtype=pre.dtype))
+        gated = last.weight.detach()[None] * active[:, None, :]  # [Q, 12, H]
+        inputs = observations @ observations.T + 1
+        hidden_layer = torch.einsum("qih,pjh,qp->qipj", gated, gated, inputs)
+        count = observations.shape[0] * outputs
+        return output_layer + hidden_layer.reshape(count, count)
+
+
+def make_policy(task: BasketTask, *, seed: int = 0) -> FCPolicy:
+    """The task's policy at its initialization (module docstring), in the task's dtype."""
+    start = task.centre_of_mass(task.sim.initial_state().x)
+    distance = float((start - task.target).norm())
+    window = task.settings.control_steps * task.sim.dt
+    torch.manual_seed(seed)
+    return FCPolicy(
+        task.sim.num_vertices, task.target, position_scale=distance, velocity_scale=distance / window,
+        initial_forces=hover_controls(task)[0],
+    )
+
+
+def force_space_step(policy: FCPolicy, observations: torch.Tensor, force_change: torch.Tensor, damping: float) -> float:
+    """Change the policy's parameters by ``Δθ = Jᵀ (J Jᵀ + μ I)⁻¹ ΔF`` (module docstring).
+
+    Args:
+        policy: The policy, updated in place.
+        observations: The visited observations [Q, 6 V].
+        force_change: The wanted change of the forces at them [N], [Q, 4, 3].
+        damping: μ relative to the mean diagonal of ``J Jᵀ``.
+
+    Returns:
+        The fit's relative residual ``‖F(θ + Δθ) − F(θ) − ΔF‖ / ‖ΔF‖`` at the visited states
+        (the network's nonlinearity and the damping).
+    """
+    kernel = policy.tangent_kernel(observations)
+    shift = damping * kernel.diagonal().mean() * torch.eye(kernel.shape[0], dtype=kernel.dtype)
+    coefficients = torch.linalg.solve(kernel + shift, force_change.reshape(-1))
+    parameters = list(policy.parameters())
+    before = policy(observations)
+    # Δθ = Jᵀ c: a vector-Jacobian product of the outputs at the visited states
+    delta = torch.autograd.grad(before, parameters, grad_outputs=coefficients.view_as(before))
+    with torch.no_grad():
+        for parameter, change in zip(parameters, delta):
+            parameter.add_(change)
+        residual = policy(observations) - before - force_change
+    return float(residual.norm() / force_change.norm().clamp_min(1e-300))
 
 
 def train_fc_policy(
     task: BasketTask,
     *,
     budget: int = 100,
-    learning_rate: float = 1e-3,
-    max_gradient_norm: float = 1.0,
+    step_limit: float = 0.1,
+    damping: float = 0.1,
     success_error: float = 0.1,
     seed: int = 0,
     progress: bool = True,
 ) -> MethodResult:
-    """Train an :class:`FCPolicy` with Adam on ``task.loss`` through the simulator.
+    """Train the policy (:func:`make_policy`) through the simulator by force-space Gauss–Newton steps.
 
     One sample is one rollout with the policy in the loop and its backward pass. Stops at
     ``success_error`` or after ``budget`` samples; the best rollout is reported.
+
+    Args:
+        task: The task (its settings fix the policy's queries and the horizon).
+        budget: Most samples (rollouts).
+        step_limit: Largest change of one corner force component at one query per step [N].
+        damping: Levenberg–Marquardt damping of the fit, relative to the kernel's mean diagonal.
+        success_error: Stop once the metric is at most this.
+        seed: Seeds the hidden layer's initialization.
+        progress: Show a progress bar.
     """
     if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
         raise ValueError(f"budget must be a positive int, got {budget!r}")
-    torch.manual_seed(seed)
-    hover = hover_controls(task)[0]
-    policy = FCPolicy(task.sim.num_vertices, task.target.float(), initial_forces=hover.float()).to(task.target.dtype)
-    optimizer = torch.optim.Adam(policy.parameters(), lr=learning_rate)
+    if not (step_limit > 0):
+        raise ValueError(f"step_limit must be positive, got {step_limit}")
+    if not (damping > 0):
+        raise ValueError(f"damping must be positive, got {damping}")
+    s = task.settings
+    query_count = s.control_steps // s.policy_interval_steps
+    step_size = free_flight_step(task, s.policy_interval_steps)
+    policy = make_policy(task, seed=seed)
     clock = time.perf_counter()
-    curve, losses, best = [], [], None
+    curve, losses, gradient_norms, fit_residuals = [], [], [], []
+    best = None
     bar = tqdm(range(1, budget + 1), desc="ours + FC", unit="sample", disable=not progress)
     for sample in bar:
-        optimizer.zero_grad()
-        positions = task.rollout_closed_loop(lambda step, state: policy(state.x, state.v))
+        # a zero offset on each query's forces: its gradient is ∂L/∂F_q
+        offsets = task.target.new_zeros(query_count, len(CORNER_NODES), 3, requires_grad=True)
+        observations: dict[int, torch.Tensor] = {}  # by query (checkpointing re-runs queries)
+        forces: dict[int, torch.Tensor] = {}
+
+        def controller(step: int, state: State) -> torch.Tensor:
+            query = step // s.policy_interval_steps
+            observation = policy.observe(state.x, state.v)
+            observations[query] = observation.detach()
+            output = policy(observation) + offsets[query]
+            forces[query] = output.detach()
+            return output
+
+        positions = task.rollout_closed_loop(controller)
         loss = task.loss(positions)
         error = task.error(positions)
         curve.append([sample, error])
         losses.append(float(loss.detach()))
         if best is None or error < best[0]:
-            best = (error, sample, positions.detach())
+            best = (error, sample, positions.detach(), torch.stack([forces[q] for q in range(query_count)]))
         bar.set_postfix(error=f"{error:.3f}", best=f"{best[0]:.3f}")
         if error <= success_error:
             break
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), max_gradient_norm)
-        optimizer.step()
+        force_gradient, *parameter_gradients = torch.autograd.grad(loss, [offsets, *policy.parameters()])
+        gradient_norms.append(float(torch.cat([g.reshape(-1) for g in parameter_gradients]).norm()))
+        force_change = -(step_size * force_gradient).clamp(-step_limit, step_limit)
+        visited = torch.stack([observations[q] for q in range(query_count)])
+        fit_residuals.append(force_space_step(policy, visited, force_change, damping))
     bar.close()
-    error, samples, positions = best
-    s = task.settings
+    error, samples, positions, best_forces = best
     return MethodResult(
         error=error,
         samples=samples,
-        env_steps=len(curve) * (s.control_steps // s.policy_interval_steps),
+        env_steps=len(curve) * query_count,
         simulated_steps=len(curve) * s.horizon_steps,
         wall_s=time.perf_counter() - clock,
         curve=curve,
         positions=positions,
-        details={"losses": losses, "learning_rate": learning_rate, "max_gradient_norm": max_gradient_norm,
-                 "parameters": sum(p.numel() for p in policy.parameters())},
+        details={
+            "losses": losses, "gradient_norms": gradient_norms, "fit_residuals": fit_residuals,
+            "step_size": step_size, "step_limit": step_limit, "damping": damping,
+            "position_scale_m": policy.position_scale, "velocity_scale_m_per_s": policy.velocity_scale,
+            "parameters": sum(p.numel() for p in policy.parameters()), "forces": best_forces.tolist(),
+        },
     )

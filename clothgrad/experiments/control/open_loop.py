@@ -25,11 +25,20 @@ from tqdm import tqdm
 from clothgrad.experiments.control.task import CORNER_NODES, BasketTask, MethodResult
 
 
-def free_flight_step(task: BasketTask) -> float:
-    """The Gauss–Newton step size 1 / λ [N²/m²] of contact-free flight (module docstring)."""
+def free_flight_step(task: BasketTask, interval_steps: int | None = None) -> float:
+    """The Gauss–Newton step size 1 / λ [N²/m²] of contact-free flight (module docstring).
+
+    Args:
+        task: The task (its mass, time step, horizon and control window).
+        interval_steps: Steps over which each force is held (default: the open-loop controls'
+            ``interval_steps``; a closed-loop policy holds its forces ``policy_interval_steps``).
+    """
     s, dt = task.settings, task.sim.dt
+    interval = s.interval_steps if interval_steps is None else interval_steps
+    if s.control_steps % interval:
+        raise ValueError(f"control_steps ({s.control_steps}) must be a multiple of interval_steps ({interval})")
     steps = torch.arange(s.control_steps, dtype=torch.float64)
-    weights = (dt**2 * (s.horizon_steps - steps)).reshape(s.interval_count, s.interval_steps).sum(1)
+    weights = (dt**2 * (s.horizon_steps - steps)).reshape(-1, interval).sum(1)
     return task.total_mass**2 / (len(CORNER_NODES) * float((weights**2).sum()))
 
 
