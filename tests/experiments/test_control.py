@@ -139,14 +139,17 @@ def test_initial_policy_is_the_weight_carrying_constant(contact_task: BasketTask
 
 
 def test_tangent_kernel_equals_the_jacobian_product_of_autograd(contact_task: BasketTask):
-    """The closed-form ``J Jᵀ`` of the FC policy equals J Jᵀ with J from torch.func.jacrev
-    (float64, to round-off), at states where some hidden units are off."""
+    """The closed-form ``J' J'ᵀ`` of the FC policy (all parameters but the output bias) equals
+    J' J'ᵀ with J' from torch.func.jacrev (float64, to round-off), at states where some hidden
+    units are off."""
     torch.manual_seed(4)
     policy = FCPolicy(5, contact_task.target, hidden=16)
     observations = torch.randn(3, 6 * 5, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
     params = {name: p.detach() for name, p in policy.named_parameters()}
     jacobians = torch.func.jacrev(lambda values: torch.func.functional_call(policy, values, (observations,)))(params)
-    jacobian = torch.cat([jacobians[name].reshape(36, -1) for name in params], dim=1)
+    features = ["network.0.weight", "network.0.bias", "network.2.weight"]
+    assert set(params) == {*features, "network.2.bias"}
+    jacobian = torch.cat([jacobians[name].reshape(36, -1) for name in features], dim=1)
     expected = jacobian @ jacobian.T
     kernel = policy.tangent_kernel(observations)
     assert 0 < float((policy.network[0](observations) > 0).double().mean()) < 1
@@ -154,7 +157,8 @@ def test_tangent_kernel_equals_the_jacobian_product_of_autograd(contact_task: Ba
 
 
 def test_force_space_step_moves_the_forces_at_the_visited_states_by_the_wanted_change(contact_task: BasketTask):
-    """The Levenberg-Marquardt step realizes the wanted force change at the given observations:
+    """The force-space step realizes the wanted force change at the given observations (its
+    constant part by the output bias, the rest by a Levenberg-Marquardt step of the weights):
     exactly (to the damping) from the initial policy, whose forces are affine in the only
     parameters with a non-zero Jacobian (the output layer); to second order in the change from
     a random policy."""

@@ -28,15 +28,26 @@ falling freely L ≈ 3000 m², in it L ≈ 0) and its gradient spans nine orders
 the step is chosen where the open-loop method chooses it, in force space: the policy's forces
 at the visited states should change by the open-loop method's step for forces held over one
 policy interval, ``ΔF_q = −clip(s g_q, ±step_limit)`` with ``s`` the Gauss–Newton step size of
-contact-free flight (:func:`~clothgrad.experiments.control.open_loop.free_flight_step`), and
-the parameters take the smallest change that produces it to first order,
+contact-free flight (:func:`~clothgrad.experiments.control.open_loop.free_flight_step`). The
+network then takes that change in two parts:
 
-    Δθ = Jᵀ (J Jᵀ + μ I)⁻¹ ΔF,   J = [J_1; …; J_Q]  ([12 Q, P]),  μ = damping · mean diag(J Jᵀ),
+- its constant part, ``mean_q ΔF_q``, goes to the output bias: a force held over the whole
+  control window (in flight, 96 % of the Gauss–Newton step of such a force);
+- the rest, ``R_q = ΔF_q − mean_q ΔF_q``, is fitted by the other parameters θ' with the
+  smallest change that produces it to first order, the damped (Levenberg–Marquardt) step
 
-the Levenberg–Marquardt step of fitting the network to the improved forces (``J Jᵀ`` is the
-network's tangent kernel on the visited states). A policy made only of its output bias would
-get ``Δb = mean_q ΔF_q``: the open-loop method with one interval. The gradient is the true
-gradient of the whole rollout; the physics enters only through the step size.
+      Δθ' = J'ᵀ (J' J'ᵀ + μ I)⁻¹ R,   J' = ∂F/∂θ' at the visited states [12 Q, P'],
+      μ = damping · mean diag(J' J'ᵀ)
+
+  (``J' J'ᵀ`` is the network's tangent kernel on the visited states, in closed form).
+
+Why split: in the joint least-norm fit the output bias is the most expensive way to change a
+force (a unit change of the force costs a unit of bias, but only 1/‖h‖² of output weights,
+‖h‖² ≈ 8 for the hidden features h), so a constant change went almost all into ``W₂ h``; as
+ReLU features grow linearly with the state, the learnt change then grew with the speed and
+height of the throw, and the feedback ran away (a loss of 19873 m² after a step, best 100 %
+after 50 samples). The gradient is the true gradient of the whole rollout; the physics enters
+only through the step size.
 """
 
 from __future__ import annotations
@@ -96,22 +107,28 @@ class FCPolicy(nn.Module):
         return self.network(observation).reshape(*observation.shape[:-1], len(CORNER_NODES), 3)
 
     def tangent_kernel(self, observations: torch.Tensor) -> torch.Tensor:
-        """``J Jᵀ`` [12 Q, 12 Q] at observations [Q, 6 V], J = ∂(outputs [Q, 12])/∂(all parameters).
+        """``J' J'ᵀ`` [12 Q, 12 Q] at observations [Q, 6 V], J' = ∂(outputs [Q, 12])/∂(W₁, b₁, W₂).
 
-        In closed form for F = W₂ h + b₂, h = relu(z), z = W₁ o + b₁: ∂F_i/∂(W₂, b₂) = e_i (h, 1)
-        and ∂F_i/∂(W₁, b₁) = (W₂[i] ⊙ relu'(z)) (o, 1), so entry ((q, i), (p, j)) is
-        ``δ_ij (h_q·h_p + 1) + (W₂[i] ⊙ a_q)·(W₂[j] ⊙ a_p) (o_q·o_p + 1)``, a = relu'(z).
+        The output bias is left out (:func:`force_space_step` moves it separately). In closed
+        form for F = W₂ h + b₂, h = relu(z), z = W₁ o + b₁: ∂F_i/∂W₂ = e_i hᵀ and
+        ∂F_i/∂(W₁, b₁) = (W₂[i] ⊙ relu'(z)) (oᵀ, 1), so entry ((q, i), (p, j)) is
+        ``δ_ij h_q·h_p + (W₂[i] ⊙ a_q)·(W₂[j] ⊙ a_p) (o_q·o_p + 1)``, a = relu'(z).
         """
         first, _, last = self.network
         pre = first(observations).detach()
         hidden, active = pre.clamp_min(0), (pre > 0).to(pre.dtype)
         outputs = last.out_features
-        output_layer = torch.kron(hidden @ hidden.T + 1, torch.eye(outputs, dtype=pre.dtype))
+        output_weights = torch.kron(hidden @ hidden.T, torch.eye(outputs, dtype=pre.dtype))
         gated = last.weight.detach()[None] * active[:, None, :]  # [Q, 12, H]
         inputs = observations @ observations.T + 1
         hidden_layer = torch.einsum("qih,pjh,qp->qipj", gated, gated, inputs)
         count = observations.shape[0] * outputs
-        return output_layer + hidden_layer.reshape(count, count)
+        return output_weights + hidden_layer.reshape(count, count)
+
+    def feature_parameters(self) -> list[nn.Parameter]:
+        """W₁, b₁, W₂: the parameters of :meth:`tangent_kernel` (all but the output bias)."""
+        first, _, last = self.network
+        return [first.weight, first.bias, last.weight]
 
 
 def make_policy(task: BasketTask, *, seed: int = 0) -> FCPolicy:
@@ -127,28 +144,34 @@ def make_policy(task: BasketTask, *, seed: int = 0) -> FCPolicy:
 
 
 def force_space_step(policy: FCPolicy, observations: torch.Tensor, force_change: torch.Tensor, damping: float) -> float:
-    """Change the policy's parameters by ``Δθ = Jᵀ (J Jᵀ + μ I)⁻¹ ΔF`` (module docstring).
+    """Change the policy so that its forces at the visited states change by ΔF (module docstring).
+
+    The output bias takes ``mean_q ΔF_q``; W₁, b₁, W₂ take ``J'ᵀ (J' J'ᵀ + μ I)⁻¹ R`` for the
+    rest R.
 
     Args:
         policy: The policy, updated in place.
         observations: The visited observations [Q, 6 V].
         force_change: The wanted change of the forces at them [N], [Q, 4, 3].
-        damping: μ relative to the mean diagonal of ``J Jᵀ``.
+        damping: μ relative to the mean diagonal of ``J' J'ᵀ``.
 
     Returns:
         The fit's relative residual ``‖F(θ + Δθ) − F(θ) − ΔF‖ / ‖ΔF‖`` at the visited states
-        (the network's nonlinearity and the damping).
+        (the damping, which leaves part of R out, and the network's nonlinearity).
     """
+    constant = force_change.mean(dim=0)
+    rest = force_change - constant
     kernel = policy.tangent_kernel(observations)
     shift = damping * kernel.diagonal().mean() * torch.eye(kernel.shape[0], dtype=kernel.dtype)
-    coefficients = torch.linalg.solve(kernel + shift, force_change.reshape(-1))
-    parameters = list(policy.parameters())
+    coefficients = torch.linalg.solve(kernel + shift, rest.reshape(-1))
+    parameters = policy.feature_parameters()
     before = policy(observations)
-    # Δθ = Jᵀ c: a vector-Jacobian product of the outputs at the visited states
+    # Δθ' = J'ᵀ c: a vector-Jacobian product of the outputs at the visited states
     delta = torch.autograd.grad(before, parameters, grad_outputs=coefficients.view_as(before))
     with torch.no_grad():
         for parameter, change in zip(parameters, delta):
             parameter.add_(change)
+        policy.network[-1].bias.add_(constant.reshape(-1))
         residual = policy(observations) - before - force_change
     return float(residual.norm() / force_change.norm().clamp_min(1e-300))
 
@@ -212,7 +235,7 @@ def train_fc_policy(
         losses.append(float(loss.detach()))
         if best is None or error < best[0]:
             best = (error, sample, positions.detach(), torch.stack([forces[q] for q in range(query_count)]))
-        bar.set_postfix(error=f"{error:.3f}", best=f"{best[0]:.3f}")
+        bar.set_postfix(loss=f"{losses[-1]:.3g}", error=f"{error:.3f}", best=f"{best[0]:.3f}")
         if error <= success_error:
             break
         force_gradient, *parameter_gradients = torch.autograd.grad(loss, [offsets, *policy.parameters()])
