@@ -166,13 +166,27 @@ def test_force_space_step_moves_the_forces_at_the_visited_states_by_the_wanted_c
     observations = torch.randn(6, 6 * 81, dtype=torch.float64, generator=generator)
     change = 1e-4 * torch.randn(6, 4, 3, dtype=torch.float64, generator=generator)
     policy = make_policy(contact_task)
-    assert force_space_step(policy, observations, change, damping=1e-10) < 1e-6
+    assert force_space_step(policy, observations, change, step_limit=1.0, damping=1e-10) < 1e-6
     torch.manual_seed(2)
     random_policy = FCPolicy(81, contact_task.target)
     before = random_policy(observations).detach()
-    residual = force_space_step(random_policy, observations, change, damping=1e-10)
+    residual = force_space_step(random_policy, observations, change, step_limit=1.0, damping=1e-10)
     assert residual < 1e-2
     assert torch.allclose(random_policy(observations).detach() - before, change, rtol=0, atol=1e-2 * float(change.abs().max()))
+
+
+def test_force_step_is_clipped_after_its_constant_part_is_taken(contact_task: BasketTask):
+    """A contact spike (one query's step 1e6 × the others', of the other sign) moves the
+    constant force by +step_limit, as the open-loop method's sum-then-clip would; clipping each
+    query first would have averaged to the small entries' sign."""
+    policy = make_policy(contact_task)
+    observations = torch.randn(10, 6 * 81, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
+    step = torch.full((10, 4, 3), -0.01, dtype=torch.float64)
+    step[3] = 1e4
+    bias = policy.network[-1].bias.detach().clone()
+    force_space_step(policy, observations, step, step_limit=0.1, damping=0.1)
+    assert torch.allclose(policy.network[-1].bias.detach() - bias, torch.full((12,), 0.1, dtype=torch.float64))
+    assert float(step.clamp(-0.1, 0.1).mean()) < 0
 
 
 def test_fc_training_steps_are_scaled_like_the_gauss_newton_step_in_free_flight():
@@ -223,7 +237,7 @@ def test_cli_quick_run_writes_the_documented_json(tmp_path: Path):
     assert {"results", "paper", "command", "versions", "machine"} <= result.keys()
     assert set(result["results"]) == {"ours", "ours_fc", "point_mass", "ppo"}
     for method, entry in result["results"].items():
-        assert {"error", "samples", "env_steps", "simulated_steps", "wall_s", "curve"} <= entry.keys(), method
+        assert {"error", "samples", "env_steps", "simulated_steps", "wall_s", "curve", "best_rollout"} <= entry.keys(), method
         assert entry["error"] > 0
     assert result["paper"]["ours"] == {"error": 0.17, "samples": 53}
     assert result["results"]["ppo"]["env_steps"] >= 20

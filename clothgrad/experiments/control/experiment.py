@@ -86,8 +86,9 @@ def run_control(
 
     Returns:
         ``{"results": {method: {"error", "samples", "env_steps", "simulated_steps", "wall_s",
-        "curve", ...}}, "paper", "settings", "seed", "command", "versions", "machine"}``; a
-        method whose simulation failed has ``{"failed": message}`` instead.
+        "curve", "best_rollout", ...}}, "paper", "settings", "seed", "command", "versions",
+        "machine"}`` (``best_rollout``: the best rollout's highest centre of mass, its closest
+        approach and its end); a method whose simulation failed has ``{"failed": message}``.
     """
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
@@ -103,7 +104,7 @@ def run_control(
             results[method] = {"failed": str(error)}
             continue
         outcomes[method] = outcome
-        results[method] = outcome.summary()
+        results[method] = {**outcome.summary(), "best_rollout": _describe_rollout(task, outcome.positions)}
     result = {
         "results": results,
         "paper": PAPER_TABLE_3,
@@ -158,6 +159,21 @@ def _run_method(method, task, settings, budgets, seed, success_error, ppo_max_fo
     if method == "ours_fc":
         return train_fc_policy(task, budget=budgets["ours_fc"], success_error=success_error, seed=seed, progress=progress)
     return train_ppo(settings, budget=budgets["ppo"], max_force=ppo_max_force, seed=seed, progress=progress)
+
+
+def _describe_rollout(task: BasketTask, positions: torch.Tensor) -> dict[str, Any]:
+    """Where the best rollout's centre of mass went: its highest point, its closest approach to
+    the target and its end (a throw that lands by the end of the horizon and one that rests in
+    the basket earlier have the same metric)."""
+    com = task.centre_of_mass(positions.detach())
+    distances = (com - task.target).norm(dim=-1)
+    closest = int(distances.argmin())
+    dt = task.sim.dt
+    return {
+        "highest_z_m": float(com[:, 2].max()), "highest_at_s": float(com[:, 2].argmax()) * dt,
+        "closest_at_s": closest * dt, "final_com_m": com[-1].tolist(),
+        "final_com_speed_m_per_s": float((com[-1] - com[-2]).norm()) / dt,
+    }
 
 
 def _rl_versions() -> dict[str, str]:

@@ -25,11 +25,10 @@ observations), and ``∂L/∂θ = Σ_q J_qᵀ g_q`` with ``J_q = ∂F_q/∂θ`` 
 gradient steps on θ (Adam, lr 1e-3, norm clipping: 104.5 % after 20 samples) move the forces by
 arbitrary amounts: the loss has three regimes (on the table L ≈ 9 m², missing the basket and
 falling freely L ≈ 3000 m², in it L ≈ 0) and its gradient spans nine orders of magnitude. So
-the step is chosen where the open-loop method chooses it, in force space: the policy's forces
-at the visited states should change by the open-loop method's step for forces held over one
-policy interval, ``ΔF_q = −clip(s g_q, ±step_limit)`` with ``s`` the Gauss–Newton step size of
-contact-free flight (:func:`~clothgrad.experiments.control.open_loop.free_flight_step`). The
-network then takes that change in two parts:
+the step is chosen where the open-loop method chooses it, in force space: the Gauss–Newton
+step of contact-free flight for forces held over one policy interval, ``ΔF_q = −s g_q`` with
+``s`` from :func:`~clothgrad.experiments.control.open_loop.free_flight_step`. The network takes
+it in two parts, each clipped to ``±step_limit`` per entry as the open-loop controls are:
 
 - its constant part, ``mean_q ΔF_q``, goes to the output bias: a force held over the whole
   control window (in flight, 96 % of the Gauss–Newton step of such a force);
@@ -40,6 +39,11 @@ network then takes that change in two parts:
       μ = damping · mean diag(J' J'ᵀ)
 
   (``J' J'ᵀ`` is the network's tangent kernel on the visited states, in closed form).
+
+Clipping after the split matters: where the cloth touches something, one query's gradient can
+be 1e6 × the others'; the open-loop method sums an interval's gradient before clipping, and so
+does the mean here, while clipping each query first and averaging turned such a step into a
+majority vote of the many small entries, often of the other sign.
 
 Why split: in the joint least-norm fit the output bias is the most expensive way to change a
 force (a unit change of the force costs a unit of bias, but only 1/‖h‖² of output weights,
@@ -143,24 +147,28 @@ def make_policy(task: BasketTask, *, seed: int = 0) -> FCPolicy:
     )
 
 
-def force_space_step(policy: FCPolicy, observations: torch.Tensor, force_change: torch.Tensor, damping: float) -> float:
-    """Change the policy so that its forces at the visited states change by ΔF (module docstring).
+def force_space_step(
+    policy: FCPolicy, observations: torch.Tensor, force_step: torch.Tensor, *, step_limit: float, damping: float
+) -> float:
+    """Change the policy's forces at the visited states by a force step (module docstring).
 
-    The output bias takes ``mean_q ΔF_q``; W₁, b₁, W₂ take ``J'ᵀ (J' J'ᵀ + μ I)⁻¹ R`` for the
-    rest R.
+    The output bias takes the constant part ``mean_q ΔF_q``, clipped to ``±step_limit``; W₁, b₁
+    and W₂ take ``J'ᵀ (J' J'ᵀ + μ I)⁻¹ R`` for the rest R, clipped to ``±step_limit``.
 
     Args:
         policy: The policy, updated in place.
         observations: The visited observations [Q, 6 V].
-        force_change: The wanted change of the forces at them [N], [Q, 4, 3].
+        force_step: The wanted change ΔF of the forces at them [N], [Q, 4, 3], before clipping.
+        step_limit: Largest change of the constant part and of the rest, per entry [N].
         damping: μ relative to the mean diagonal of ``J' J'ᵀ``.
 
     Returns:
-        The fit's relative residual ``‖F(θ + Δθ) − F(θ) − ΔF‖ / ‖ΔF‖`` at the visited states
-        (the damping, which leaves part of R out, and the network's nonlinearity).
+        The fit's relative residual ``‖F(θ + Δθ) − F(θ) − ΔF_clipped‖ / ‖ΔF_clipped‖`` at the
+        visited states (the damping, which leaves part of R out, and the network's nonlinearity).
     """
-    constant = force_change.mean(dim=0)
-    rest = force_change - constant
+    mean = force_step.mean(dim=0)
+    constant = mean.clamp(-step_limit, step_limit)
+    rest = (force_step - mean).clamp(-step_limit, step_limit)
     kernel = policy.tangent_kernel(observations)
     shift = damping * kernel.diagonal().mean() * torch.eye(kernel.shape[0], dtype=kernel.dtype)
     coefficients = torch.linalg.solve(kernel + shift, rest.reshape(-1))
@@ -172,8 +180,9 @@ def force_space_step(policy: FCPolicy, observations: torch.Tensor, force_change:
         for parameter, change in zip(parameters, delta):
             parameter.add_(change)
         policy.network[-1].bias.add_(constant.reshape(-1))
-        residual = policy(observations) - before - force_change
-    return float(residual.norm() / force_change.norm().clamp_min(1e-300))
+        wanted = constant + rest
+        residual = policy(observations) - before - wanted
+    return float(residual.norm() / wanted.norm().clamp_min(1e-300))
 
 
 def train_fc_policy(
@@ -194,7 +203,8 @@ def train_fc_policy(
     Args:
         task: The task (its settings fix the policy's queries and the horizon).
         budget: Most samples (rollouts).
-        step_limit: Largest change of one corner force component at one query per step [N].
+        step_limit: Largest change per step of one corner force component [N], for the
+            constant part of the step and for the rest.
         damping: Levenberg–Marquardt damping of the fit, relative to the kernel's mean diagonal.
         success_error: Stop once the metric is at most this.
         seed: Seeds the hidden layer's initialization.
@@ -240,9 +250,9 @@ def train_fc_policy(
             break
         force_gradient, *parameter_gradients = torch.autograd.grad(loss, [offsets, *policy.parameters()])
         gradient_norms.append(float(torch.cat([g.reshape(-1) for g in parameter_gradients]).norm()))
-        force_change = -(step_size * force_gradient).clamp(-step_limit, step_limit)
         visited = torch.stack([observations[q] for q in range(query_count)])
-        fit_residuals.append(force_space_step(policy, visited, force_change, damping))
+        step = -step_size * force_gradient
+        fit_residuals.append(force_space_step(policy, visited, step, step_limit=step_limit, damping=damping))
     bar.close()
     error, samples, positions, best_forces = best
     return MethodResult(
