@@ -181,7 +181,7 @@ def test_force_step_is_clipped_after_its_constant_part_is_taken(contact_task: Ba
     query first would have averaged to the small entries' sign."""
     policy = make_policy(contact_task)
     observations = torch.randn(10, 6 * 81, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
-    step = torch.full((10, 4, 3), -0.01, dtype=torch.float64)
+    step = torch.full((10, 4, 3), -0.02, dtype=torch.float64)
     step[3] = 1e4
     bias = policy.network[-1].bias.detach().clone()
     force_space_step(policy, observations, step, step_limit=0.1, damping=0.1)
