@@ -17,12 +17,13 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from clothgrad.errors import SimulationError
     from clothgrad.gradients import GradientReport, gradcheck
-    from clothgrad.response.impact_zones import CollisionResolutionError
+    from clothgrad.response.impact_zones import CollisionFallbackWarning, CollisionResolutionError
     from clothgrad.scene import Scene, load_scene, scene_names
     from clothgrad.simulator import Simulator
     from clothgrad.state import Params, State
 
 _SOURCES = {
+    "CollisionFallbackWarning": "clothgrad.response.impact_zones",
     "CollisionResolutionError": "clothgrad.response.impact_zones",
     "GradientReport": "clothgrad.gradients",
     "Params": "clothgrad.state",

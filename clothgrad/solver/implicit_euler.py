@@ -9,7 +9,7 @@ linear solve carry their own exact adjoints.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -23,7 +23,8 @@ from clothgrad.forces.stretching import stretching_forces
 from clothgrad.forces.wind import wind_forces
 from clothgrad.model import Model
 from clothgrad.solver.blocks import block_matvec
-from clothgrad.solver.linear import block_solve
+from clothgrad.solver.linear import LinearSolver, block_solve
+from clothgrad.solver.patterns import GrowingPattern
 from clothgrad.state import Params
 
 
@@ -44,6 +45,10 @@ class StepInputs:
         geometry_x: Positions [m], [V, 3], whose face normals the wind and whose dihedral
             angles the bending lookup read when the scene caches world-space geometry (the
             ``diffsim`` dialect; ``State.geometry_x``); ``None``: the current positions.
+        linear_solver: Factorizes the implicit matrix (keeps its symbolic analyses between
+            steps; its ``reports`` describe the step's factorizations).
+        contact_pattern: The block pattern grown by contacts, kept between steps (``None``: one
+            of the step's own, static pattern plus its contact blocks).
     """
 
     dt: float
@@ -55,6 +60,8 @@ class StepInputs:
     obstacle_velocities: torch.Tensor | None = None
     contact_gradients: bool = True
     geometry_x: torch.Tensor | None = None
+    linear_solver: LinearSolver = field(default_factory=LinearSolver)
+    contact_pattern: GrowingPattern | None = None
 
 
 def implicit_euler_step(
@@ -116,20 +123,26 @@ def implicit_euler_step(
                 # larger (the implicit solve lets the cloth come to rest in the layer instead).
                 # The normal forces are read off the step without friction (friction is
                 # tangential: on a flat contact it leaves them unchanged).
-                v_frictionless = v + block_solve(matrix, h * (force + h * jx_v), pattern)
+                v_frictionless = v + block_solve(matrix, h * (force + h * jx_v), pattern, inputs.linear_solver)
                 normal_force = contact.step_normal_force(v_frictionless, h)
             else:
                 normal_force = contact.repulsion.magnitude
             force, matrix = contact.add_friction(force, matrix, normal_force, h)
     rhs = h * (force + h * jx_v)
-    dv = block_solve(matrix, rhs, pattern)
+    dv = block_solve(matrix, rhs, pattern, inputs.linear_solver)
     v_next = v + dv
     return x + h * v_next, v_next
 
 
 class _ContactTerms:
     """The contacts' repulsion and friction in the implicit system (the matrix pattern grows by
-    the blocks between cloth vertices of cloth–cloth pairs)."""
+    the blocks between cloth vertices of cloth–cloth pairs).
+
+    A crumpled 64 × 64 cloth has ~100k close pairs whose 1.8M blocks between cloth vertices fall
+    onto ~92k distinct blocks: the pairs' blocks, [P, 4, 4, 3, 3], are summed into the pattern by
+    one ``index_add`` per term over all their slots (those with an obstacle vertex, which has no
+    block, into a block that is dropped), not copied out slot by slot first.
+    """
 
     def __init__(self, model: Model, x: torch.Tensor, v: torch.Tensor, mass: torch.Tensor, inputs: StepInputs):
         scene = model.scene
@@ -151,25 +164,31 @@ class _ContactTerms:
         self.free = self.vertices < model.vertex_count
         self.mu = torch.where(self.free.all(1), scene.friction, scene.obstacle_friction).to(x.dtype)
         self.has_friction = bool((self.mu > 0).any())
-        self.both = self.free[:, :, None] & self.free[:, None, :]
-        self.rows = self.vertices[:, :, None].expand(-1, 4, 4)[self.both]
-        self.cols = self.vertices[:, None, :].expand(-1, 4, 4)[self.both]
-        self.free_rows = self.free[:, :, None].expand(-1, 4, 4)
-        self.extra_index: torch.Tensor | None = None
+        both = self.free[:, :, None] & self.free[:, None, :]
+        keys = self.vertices[:, :, None] * model.vertex_count + self.vertices[:, None, :]
+        patterns = inputs.contact_pattern if inputs.contact_pattern is not None else GrowingPattern(model.pattern)
+        self.pattern, self.static_index, located = patterns.locate(keys[both])
+        self.slots = (
+            torch.full(keys.shape, self.pattern.block_count, dtype=torch.int64, device=x.device)
+            .masked_scatter(both, located)
+            .reshape(-1)
+        )
+
+    def _summed(self, blocks: torch.Tensor, factor: float) -> torch.Tensor:
+        """``factor ×`` the pairs' blocks [P, 4, 4, 3, 3] summed onto the pattern, [B, 3, 3]."""
+        count = self.pattern.block_count
+        summed = blocks.new_zeros(count + 1, 3, 3).index_add(0, self.slots, blocks.reshape(-1, 3, 3), alpha=factor)
+        return summed[:count]
 
     def add_repulsion(self, force, jx_v, matrix, h: float):
         """Force [V, 3], ``∂f/∂x v`` [V, 3] and matrix with the repulsion; the grown pattern."""
         free, verts = self.free, self.vertices
-        force = force.index_add(0, verts[free], self.repulsion.force[free])
-        rows = self.vertices[:, :, None].expand(-1, 4, 4)[self.free_rows]
-        cols = self.vertices[:, None, :].expand(-1, 4, 4)[self.free_rows]
-        coupling = torch.bmm(self.repulsion.jacobian[self.free_rows], self.all_velocities[cols].unsqueeze(-1))
-        jx_v = jx_v.index_add(0, rows, coupling.squeeze(-1))
-        jx_blocks = self.repulsion.jacobian[self.both]
-        pattern, static_index, self.extra_index = self.model.extended_pattern(self.rows, self.cols)
-        grown = matrix.new_zeros(pattern.block_count, 3, 3).index_add(0, static_index, matrix)
-        grown = grown.index_add(0, self.extra_index, -(h * h) * jx_blocks)
-        return force, jx_v, grown, pattern
+        cloth = free.nonzero(as_tuple=True)
+        force = force.index_add(0, verts[cloth], self.repulsion.force[cloth])
+        coupling = torch.einsum("pklij,plj->pki", self.repulsion.jacobian, self.all_velocities[verts])
+        jx_v = jx_v.index_add(0, verts[cloth], coupling[cloth])
+        grown = self._summed(self.repulsion.jacobian, -(h * h)).index_add(0, self.static_index, matrix)
+        return force, jx_v, grown, self.pattern
 
     def step_normal_force(self, v_next: torch.Tensor, h: float) -> torch.Tensor:
         """The repulsion force each pair exerts over a step ending at velocities ``v_next``
@@ -189,5 +208,4 @@ class _ContactTerms:
             self.velocities, self.vertices, rep.weights, rep.normal, normal_force, self.mu, self.inverse_mass, h
         )
         force = force.index_add(0, self.vertices[self.free], friction_f[self.free])
-        matrix = matrix.index_add(0, self.extra_index, -h * friction_jv[self.both])
-        return force, matrix
+        return force, matrix + self._summed(friction_jv, -h)
