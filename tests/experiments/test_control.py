@@ -177,15 +177,20 @@ def test_force_space_step_moves_the_forces_at_the_visited_states_by_the_wanted_c
 
 def test_force_step_is_clipped_after_its_constant_part_is_taken(contact_task: BasketTask):
     """A contact spike (one query's step 1e6 × the others', of the other sign) moves the
-    constant force by +step_limit, as the open-loop method's sum-then-clip would; clipping each
-    query first would have averaged to the small entries' sign."""
+    constant force by +step_limit, as the open-loop method's sum-then-clip would (clipping each
+    query first would have averaged to the small entries' sign), and the forces at the visited
+    states follow it on average (the clipped rest is centred, so its fit does not cancel it)."""
     policy = make_policy(contact_task)
     observations = torch.randn(10, 6 * 81, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
     step = torch.full((10, 4, 3), -0.02, dtype=torch.float64)
     step[3] = 1e4
     bias = policy.network[-1].bias.detach().clone()
+    before = policy(observations).detach()
     force_space_step(policy, observations, step, step_limit=0.1, damping=0.1)
     assert torch.allclose(policy.network[-1].bias.detach() - bias, torch.full((12,), 0.1, dtype=torch.float64))
+    # the forces at the visited states move by the constant part on average: the rest's fit is centred
+    realized = (policy(observations).detach() - before).mean(dim=0)
+    assert torch.allclose(realized, torch.full((4, 3), 0.1, dtype=torch.float64), rtol=0.05)
     assert float(step.clamp(-0.1, 0.1).mean()) < 0
 
 

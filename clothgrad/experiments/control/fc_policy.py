@@ -32,7 +32,8 @@ it in two parts, each clipped to ``±step_limit`` per entry as the open-loop con
 
 - its constant part, ``mean_q ΔF_q``, goes to the output bias: a force held over the whole
   control window (in flight, 96 % of the Gauss–Newton step of such a force);
-- the rest, ``R_q = ΔF_q − mean_q ΔF_q``, is fitted by the other parameters θ' with the
+- the rest, ``R_q = ΔF_q − mean_q ΔF_q`` (centred again after clipping), is fitted by the
+  other parameters θ' with the
   smallest change that produces it to first order, the damped (Levenberg–Marquardt) step
 
       Δθ' = J'ᵀ (J' J'ᵀ + μ I)⁻¹ R,   J' = ∂F/∂θ' at the visited states [12 Q, P'],
@@ -153,7 +154,9 @@ def force_space_step(
     """Change the policy's forces at the visited states by a force step (module docstring).
 
     The output bias takes the constant part ``mean_q ΔF_q``, clipped to ``±step_limit``; W₁, b₁
-    and W₂ take ``J'ᵀ (J' J'ᵀ + μ I)⁻¹ R`` for the rest R, clipped to ``±step_limit``.
+    and W₂ take ``J'ᵀ (J' J'ᵀ + μ I)⁻¹ R`` for the rest R, clipped to ``±step_limit`` and centred
+    again (a spike's clipped rest is mostly ``−step_limit``: uncentred, its fit cancelled the
+    constant part, and the forces moved by 4 % of it).
 
     Args:
         policy: The policy, updated in place.
@@ -169,6 +172,7 @@ def force_space_step(
     mean = force_step.mean(dim=0)
     constant = mean.clamp(-step_limit, step_limit)
     rest = (force_step - mean).clamp(-step_limit, step_limit)
+    rest = rest - rest.mean(dim=0)  # clipping a spike leaves a mean; it must not undo the constant
     kernel = policy.tangent_kernel(observations)
     shift = damping * kernel.diagonal().mean() * torch.eye(kernel.shape[0], dtype=kernel.dtype)
     coefficients = torch.linalg.solve(kernel + shift, rest.reshape(-1))

@@ -3,14 +3,18 @@
 Run as ``python -m clothgrad.experiments.control.memory --checkpoint-every 100 --json PATH``; run
 one measurement per process, since the peak resident set size (``ru_maxrss``) never goes down.
 The rollout is the open-loop one with the corner forces stored in ``--controls`` (a Table 3
-result JSON; default: the gravity-compensating start) or the FC policy at its initialization
-(``--policy``). Reported: the resident set size before the rollout and its peak, and their
-difference (what the rollout's graph and its backward added).
+result JSON; default: the gravity-compensating start), a tensor schedule, or the FC policy at its
+initialization (``--policy``), a callable one (the simulator checkpoints the two differently).
+Reported, as :mod:`clothgrad.benchmarks.memory` measures them: the C heap the recorded graph
+holds after the forward pass and the heap's peak, sampled after every step (recomputed ones
+included) and after backward, both against the heap before the rollout; and the process's peak
+resident set size (which also counts memory freed but kept by the allocator).
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import resource
 import sys
@@ -20,6 +24,7 @@ from pathlib import Path
 import torch
 
 from clothgrad.benchmarks.environment import library_versions, machine_info, write_json
+from clothgrad.benchmarks.memory import _sampling_steps, heap_bytes
 from clothgrad.experiments.control.fc_policy import make_policy
 from clothgrad.experiments.control.open_loop import hover_controls
 from clothgrad.experiments.control.task import BasketTask, TaskSettings
@@ -50,22 +55,31 @@ def measure_sample(settings: TaskSettings, *, controls: torch.Tensor | None = No
         start = hover_controls(task) if controls is None else controls
         leaves = [start.detach().clone().requires_grad_(True)]
         run = lambda: task.rollout_open_loop(leaves[0])  # noqa: E731
+    # warm-up: kernels loaded, solver analysed, factor pool filled (as clothgrad.benchmarks.memory)
+    warm_up = torch.zeros(20, task.sim.num_vertices, 3, dtype=task.target.dtype, requires_grad=True)
+    task.sim.rollout(20, forces=warm_up, checkpoint_every=settings.checkpoint_every).sum().backward()
+    gc.collect()
+    base, samples = heap_bytes(), []
     before = resident_mib()
-    clock = time.perf_counter()
-    positions = run()
-    forward_s = time.perf_counter() - clock
-    after_forward = resident_mib()
-    loss = task.loss(positions)
-    clock = time.perf_counter()
-    gradients = torch.autograd.grad(loss, leaves)
-    backward_s = time.perf_counter() - clock
-    peak = peak_resident_mib()
+    with _sampling_steps(samples):
+        clock = time.perf_counter()
+        positions = run()
+        forward_s = time.perf_counter() - clock
+        held = heap_bytes() - base
+        loss = task.loss(positions)
+        clock = time.perf_counter()
+        gradients = torch.autograd.grad(loss, leaves)
+        backward_s = time.perf_counter() - clock
+        samples.append(heap_bytes())
+    peak = max(samples) - base
+    mib = 2**20
     return {
         "checkpoint_every": settings.checkpoint_every, "horizon_steps": settings.horizon_steps,
         "rollout": "fc_policy" if policy else "open_loop", "error": task.error(positions),
         "gradient_norm": float(torch.cat([g.reshape(-1) for g in gradients]).norm()),
-        "rss_before_mib": before, "rss_after_forward_mib": after_forward, "peak_rss_mib": peak,
-        "peak_added_mib": peak - before, "forward_s": forward_s, "backward_s": backward_s,
+        "held_mib": held / mib, "peak_mib": max(peak, held) / mib,
+        "rss_before_mib": before, "peak_rss_mib": peak_resident_mib(),
+        "forward_s": forward_s, "backward_s": backward_s,
     }
 
 
