@@ -104,28 +104,23 @@ def test_open_loop_loss_decreases():
     assert result.error == min(e for _, e in result.curve)
 
 
-def test_step_bound_shrinks_on_a_blow_up_and_grows_back_to_its_start():
-    """The rule: the first loss is accepted; one above ten times the best halves the bound; a
-    worse one within that factor is accepted and leaves it; a new best doubles it, never past
-    the start."""
-    bound = StepBound(0.1, reject_factor=10.0)
+def test_step_bound_shrinks_on_a_worse_loss_and_grows_back_to_its_start():
+    """The trust-region rule: the first loss is accepted; a worse one halves the bound; a better
+    one doubles it, never past the start."""
+    bound = StepBound(0.1)
     assert bound.update(5.0) and bound.value == 0.1
-    assert not bound.update(60.0) and bound.value == 0.05
-    assert not bound.update(51.0) and bound.value == 0.025
-    assert bound.update(49.0) and bound.value == 0.025
+    assert not bound.update(6.0) and bound.value == 0.05
+    assert not bound.update(5.0) and bound.value == 0.025
     assert bound.update(4.0) and bound.value == 0.05
     assert bound.update(3.0) and bound.value == 0.1
     assert bound.update(2.0) and bound.value == 0.1
-    strict = StepBound(0.1, reject_factor=1.0)
-    assert strict.update(5.0) and not strict.update(5.1) and strict.update(5.0)
-    for bad in (dict(limit=0.0), dict(limit=0.1, reject_factor=0.5), dict(limit=0.1, grow=0.5),
-                dict(limit=0.1, shrink=1.0)):
+    for bad in (dict(limit=0.0), dict(limit=0.1, grow=0.5), dict(limit=0.1, shrink=1.0)):
         with pytest.raises(ValueError):
             StepBound(**bad)
 
 
 class _SpoiledSecondRollout(BasketTask):
-    """The task with the second rollout's loss blown up, recording every rollout's controls."""
+    """The task with the second rollout's loss made worse, recording every rollout's controls."""
 
     def __init__(self, settings: TaskSettings):
         super().__init__(settings)
@@ -139,8 +134,8 @@ class _SpoiledSecondRollout(BasketTask):
         return super().loss(positions) + (1e3 if len(self.tried) == 2 else 0.0)
 
 
-def test_open_loop_steps_from_the_best_controls_with_a_smaller_bound_after_a_blown_up_rollout():
-    """After a rollout that blew the loss up, the next controls are the last accepted controls
+def test_open_loop_steps_from_the_best_controls_with_a_smaller_bound_after_a_worse_rollout():
+    """After a rollout that made the loss worse, the next controls are the best controls so far
     plus their step clipped to half the bound."""
     task = _SpoiledSecondRollout(TaskSettings(horizon_steps=30, control_steps=30, interval_steps=10, checkpoint_every=10))
     result = optimize_controls(task, budget=3, step_limit=0.1, success_error=0.0, progress=False)
@@ -154,7 +149,7 @@ def test_open_loop_steps_from_the_best_controls_with_a_smaller_bound_after_a_blo
 
 
 class _SpoiledSecondPolicyRollout(BasketTask):
-    """The task with the second closed-loop rollout's loss blown up, recording the policy's
+    """The task with the second closed-loop rollout's loss made worse, recording the policy's
     first forces of every rollout."""
 
     def __init__(self, settings: TaskSettings):
@@ -174,8 +169,8 @@ class _SpoiledSecondPolicyRollout(BasketTask):
         return super().loss(positions) + (1e3 if len(self.first_forces) == 2 else 0.0)
 
 
-def test_fc_training_returns_to_the_best_policy_with_a_smaller_bound_after_a_blown_up_rollout():
-    """After a blown-up rollout the policy is the accepted one again plus its step with half the bound:
+def test_fc_training_returns_to_the_best_policy_with_a_smaller_bound_after_a_worse_rollout():
+    """After a worse rollout the policy is the best one again plus its step with half the bound:
     at the (unchanged) start state its forces move by at most twice that bound (constant part and
     rest), while the rejected try moved them by more."""
     task = _SpoiledSecondPolicyRollout(TaskSettings(horizon_steps=30, control_steps=30, interval_steps=10,

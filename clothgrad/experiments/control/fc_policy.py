@@ -29,8 +29,8 @@ the step is chosen where the open-loop method chooses it, in force space: the Ga
 step of contact-free flight for forces held over one policy interval, ``ΔF_q = −s g_q`` with
 ``s`` from :func:`~clothgrad.experiments.control.open_loop.free_flight_step`. The network takes
 it in two parts, each clipped per entry to the step bound of the open-loop controls (it starts
-at ``step_limit`` and shrinks after a rollout that blew the loss up, when training returns to
-the last accepted policy: :mod:`~clothgrad.experiments.control.step_bound`):
+at ``step_limit`` and shrinks after a rollout that made the loss worse, when training returns to
+the best policy so far: :mod:`~clothgrad.experiments.control.step_bound`):
 
 - its constant part, ``mean_q ΔF_q``, goes to the output bias: a force held over the whole
   control window (in flight, 96 % of the Gauss–Newton step of such a force);
@@ -198,7 +198,6 @@ def train_fc_policy(
     *,
     budget: int = 100,
     step_limit: float = 0.1,
-    reject_factor: float = 10.0,
     damping: float = 0.1,
     success_error: float = 0.1,
     seed: int = 0,
@@ -216,15 +215,13 @@ def train_fc_policy(
         step_limit: Largest change per step of one corner force component [N], for the
             constant part of the step and for the rest.
         damping: Levenberg–Marquardt damping of the fit, relative to the kernel's mean diagonal.
-        reject_factor: A rollout whose loss exceeds this many times the best so far is rejected
-            (:class:`~clothgrad.experiments.control.step_bound.StepBound`).
         success_error: Stop once the metric is at most this.
         seed: Seeds the hidden layer's initialization.
         progress: Show a progress bar.
     """
     if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
         raise ValueError(f"budget must be a positive int, got {budget!r}")
-    bound = StepBound(step_limit, reject_factor=reject_factor)
+    bound = StepBound(step_limit)
     if not (damping > 0):
         raise ValueError(f"damping must be positive, got {damping}")
     s = task.settings

@@ -9,8 +9,8 @@ M the cloth's mass), the same for each corner and axis, so ``J Jᵀ = λ I₃`` 
 is then the Gauss–Newton step: it puts the contact-free final centre of mass on the target in
 one iteration. Contacts make the gradient locally huge (1e3–1e9 × the flight value where the
 cloth grazes an edge), so each entry's step is clipped to a bound that starts at ``step_limit``
-and shrinks where a step blew the loss up (:mod:`~clothgrad.experiments.control.step_bound`:
-the next try steps from the last accepted controls).
+and shrinks where a step made the loss worse (:mod:`~clothgrad.experiments.control.step_bound`:
+the next try steps from the best controls so far).
 
 The start is the gravity-compensating force (each corner pulls up with a quarter of the cloth's
 weight): from rest on the table (zero forces) the gradient is almost zero, because the table
@@ -57,7 +57,6 @@ def optimize_controls(
     *,
     budget: int = 50,
     step_limit: float = 0.1,
-    reject_factor: float = 10.0,
     success_error: float = 0.1,
     initial_controls: torch.Tensor | None = None,
     progress: bool = True,
@@ -72,15 +71,13 @@ def optimize_controls(
         task: The task (its settings fix K and the horizon).
         budget: Most samples (rollouts).
         step_limit: Largest change of one control per iteration [N] (the step bound's start).
-        reject_factor: A rollout whose loss exceeds this many times the best so far is rejected
-            (:class:`~clothgrad.experiments.control.step_bound.StepBound`).
         success_error: Stop once the metric is at most this.
         initial_controls: Start [K, 4, 3] N (default: :func:`hover_controls`).
         progress: Show a progress bar.
     """
     if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
         raise ValueError(f"budget must be a positive int, got {budget!r}")
-    bound = StepBound(step_limit, reject_factor=reject_factor)
+    bound = StepBound(step_limit)
     start = hover_controls(task) if initial_controls is None else initial_controls
     controls = start.detach().clone().requires_grad_(True)
     step_size = free_flight_step(task)
