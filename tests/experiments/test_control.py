@@ -12,7 +12,6 @@ from clothgrad.experiments.control import BasketTask, TaskSettings
 from clothgrad.experiments.control.fc_policy import FCPolicy, force_space_step, make_policy, train_fc_policy
 from clothgrad.experiments.control.open_loop import optimize_controls
 from clothgrad.experiments.control.point_mass import point_mass_forces
-from clothgrad.experiments.control.step_bound import StepBound
 from clothgrad.experiments.control.task import CORNER_NODES
 
 # 9 steps of 0.01 s: the cloth, 1.7 cm above the table, lands on it (impacts in steps 1-4, then
@@ -102,85 +101,6 @@ def test_open_loop_loss_decreases():
     assert len(losses) == 3 and len(result.details["gradient_norms"]) == 3
     assert losses[2] < losses[1] < losses[0]
     assert result.error == min(e for _, e in result.curve)
-
-
-def test_step_bound_shrinks_on_a_worse_loss_and_grows_back_to_its_start():
-    """The trust-region rule: the first loss is accepted; a worse one halves the bound; a better
-    one doubles it, never past the start."""
-    bound = StepBound(0.1)
-    assert bound.update(5.0) and bound.value == 0.1
-    assert not bound.update(6.0) and bound.value == 0.05
-    assert not bound.update(5.0) and bound.value == 0.025
-    assert bound.update(4.0) and bound.value == 0.05
-    assert bound.update(3.0) and bound.value == 0.1
-    assert bound.update(2.0) and bound.value == 0.1
-    for bad in (dict(limit=0.0), dict(limit=0.1, grow=0.5), dict(limit=0.1, shrink=1.0)):
-        with pytest.raises(ValueError):
-            StepBound(**bad)
-
-
-class _SpoiledSecondRollout(BasketTask):
-    """The task with the second rollout's loss made worse, recording every rollout's controls."""
-
-    def __init__(self, settings: TaskSettings):
-        super().__init__(settings)
-        self.tried: list[torch.Tensor] = []
-
-    def rollout_open_loop(self, controls: torch.Tensor) -> torch.Tensor:
-        self.tried.append(controls.detach().clone())
-        return super().rollout_open_loop(controls)
-
-    def loss(self, positions: torch.Tensor) -> torch.Tensor:
-        return super().loss(positions) + (1e3 if len(self.tried) == 2 else 0.0)
-
-
-def test_open_loop_steps_from_the_best_controls_with_a_smaller_bound_after_a_worse_rollout():
-    """After a rollout that made the loss worse, the next controls are the best controls so far
-    plus their step clipped to half the bound."""
-    task = _SpoiledSecondRollout(TaskSettings(horizon_steps=30, control_steps=30, interval_steps=10, checkpoint_every=10))
-    result = optimize_controls(task, budget=3, step_limit=0.1, success_error=0.0, progress=False)
-    assert result.details["accepted"] == [True, False, True]
-    assert result.details["step_bounds"] == [0.1, 0.05, 0.1]
-    assert len(result.details["gradient_norms"]) == 2  # no backward pass for the rejected rollout
-    first, second, third = task.tried
-    full_step = second - first  # clipped to 0.1: the same direction, half the bound on the retry
-    assert torch.allclose(third - first, full_step.clamp(-0.05, 0.05), atol=1e-15)
-    assert float(full_step.abs().max()) == pytest.approx(0.1)
-
-
-class _SpoiledSecondPolicyRollout(BasketTask):
-    """The task with the second closed-loop rollout's loss made worse, recording the policy's
-    first forces of every rollout."""
-
-    def __init__(self, settings: TaskSettings):
-        super().__init__(settings)
-        self.first_forces: list[torch.Tensor] = []
-
-    def rollout_closed_loop(self, policy):
-        def recording(step, state):
-            forces = policy(step, state)
-            if step == 0:
-                self.first_forces.append(forces.detach().clone())
-            return forces
-
-        return super().rollout_closed_loop(recording)
-
-    def loss(self, positions: torch.Tensor) -> torch.Tensor:
-        return super().loss(positions) + (1e3 if len(self.first_forces) == 2 else 0.0)
-
-
-def test_fc_training_returns_to_the_best_policy_with_a_smaller_bound_after_a_worse_rollout():
-    """After a worse rollout the policy is the best one again plus its step with half the bound:
-    at the (unchanged) start state its forces move by at most twice that bound (constant part and
-    rest), while the rejected try moved them by more."""
-    task = _SpoiledSecondPolicyRollout(TaskSettings(horizon_steps=30, control_steps=30, interval_steps=10,
-                                                    policy_interval_steps=10, checkpoint_every=None))
-    result = train_fc_policy(task, budget=3, step_limit=0.1, success_error=0.0, progress=False)
-    assert result.details["accepted"] == [True, False, True]
-    assert result.details["step_bounds"] == [0.1, 0.05, 0.1]
-    first, rejected, retried = task.first_forces
-    assert float((retried - first).abs().max()) <= 2 * 0.05 + 1e-12
-    assert float((rejected - first).abs().max()) > 2 * 0.05
 
 
 def _free_flight(task: BasketTask) -> BasketTask:

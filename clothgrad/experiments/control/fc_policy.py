@@ -28,9 +28,7 @@ falling freely L ≈ 3000 m², in it L ≈ 0) and its gradient spans nine orders
 the step is chosen where the open-loop method chooses it, in force space: the Gauss–Newton
 step of contact-free flight for forces held over one policy interval, ``ΔF_q = −s g_q`` with
 ``s`` from :func:`~clothgrad.experiments.control.open_loop.free_flight_step`. The network takes
-it in two parts, each clipped per entry to the step bound of the open-loop controls (it starts
-at ``step_limit`` and shrinks after a rollout that made the loss worse, when training returns to
-the best policy so far: :mod:`~clothgrad.experiments.control.step_bound`):
+it in two parts, each clipped to ``±step_limit`` per entry as the open-loop controls are:
 
 - its constant part, ``mean_q ΔF_q``, goes to the output bias: a force held over the whole
   control window (in flight, 96 % of the Gauss–Newton step of such a force);
@@ -59,7 +57,6 @@ only through the step size.
 
 from __future__ import annotations
 
-import copy
 import time
 
 import torch
@@ -68,7 +65,6 @@ from tqdm import tqdm
 
 from clothgrad import State
 from clothgrad.experiments.control.open_loop import free_flight_step, hover_controls
-from clothgrad.experiments.control.step_bound import StepBound
 from clothgrad.experiments.control.task import CORNER_NODES, BasketTask, MethodResult
 
 
@@ -205,8 +201,7 @@ def train_fc_policy(
 ) -> MethodResult:
     """Train the policy (:func:`make_policy`) through the simulator by force-space Gauss–Newton steps.
 
-    One sample is one rollout with the policy in the loop, with its backward pass where it is
-    accepted (:mod:`~clothgrad.experiments.control.step_bound`). Stops at
+    One sample is one rollout with the policy in the loop and its backward pass. Stops at
     ``success_error`` or after ``budget`` samples; the best rollout is reported.
 
     Args:
@@ -221,7 +216,8 @@ def train_fc_policy(
     """
     if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
         raise ValueError(f"budget must be a positive int, got {budget!r}")
-    bound = StepBound(step_limit)
+    if not (step_limit > 0):
+        raise ValueError(f"step_limit must be positive, got {step_limit}")
     if not (damping > 0):
         raise ValueError(f"damping must be positive, got {damping}")
     s = task.settings
@@ -229,9 +225,8 @@ def train_fc_policy(
     step_size = free_flight_step(task, s.policy_interval_steps)
     policy = make_policy(task, seed=seed)
     clock = time.perf_counter()
-    curve, losses, gradient_norms, fit_residuals, accepted, bounds = [], [], [], [], [], []
+    curve, losses, gradient_norms, fit_residuals = [], [], [], []
     best = None
-    base = None  # the accepted policy's parameters, its visited observations and force step
     bar = tqdm(range(1, budget + 1), desc="ours + FC", unit="sample", disable=not progress)
     for sample in bar:
         # a zero offset on each query's forces: its gradient is ∂L/∂F_q
@@ -257,16 +252,11 @@ def train_fc_policy(
         bar.set_postfix(loss=f"{losses[-1]:.3g}", error=f"{error:.3f}", best=f"{best[0]:.3f}")
         if error <= success_error:
             break
-        accepted.append(bound.update(losses[-1]))
-        if accepted[-1]:
-            force_gradient, *parameter_gradients = torch.autograd.grad(loss, [offsets, *policy.parameters()])
-            gradient_norms.append(float(torch.cat([g.reshape(-1) for g in parameter_gradients]).norm()))
-            visited = torch.stack([observations[q] for q in range(query_count)])
-            base = (copy.deepcopy(policy.state_dict()), visited, -step_size * force_gradient)
-        else:
-            policy.load_state_dict(base[0])
-        bounds.append(bound.value)
-        fit_residuals.append(force_space_step(policy, base[1], base[2], step_limit=bound.value, damping=damping))
+        force_gradient, *parameter_gradients = torch.autograd.grad(loss, [offsets, *policy.parameters()])
+        gradient_norms.append(float(torch.cat([g.reshape(-1) for g in parameter_gradients]).norm()))
+        visited = torch.stack([observations[q] for q in range(query_count)])
+        step = -step_size * force_gradient
+        fit_residuals.append(force_space_step(policy, visited, step, step_limit=step_limit, damping=damping))
     bar.close()
     error, samples, positions, best_forces = best
     return MethodResult(
@@ -279,8 +269,7 @@ def train_fc_policy(
         positions=positions,
         details={
             "losses": losses, "gradient_norms": gradient_norms, "fit_residuals": fit_residuals,
-            "accepted": accepted, "step_bounds": bounds, "step_size": step_size, "step_limit": step_limit,
-            "damping": damping,
+            "step_size": step_size, "step_limit": step_limit, "damping": damping,
             "position_scale_m": policy.position_scale, "velocity_scale_m_per_s": policy.velocity_scale,
             "parameters": sum(p.numel() for p in policy.parameters()), "forces": best_forces.tolist(),
         },

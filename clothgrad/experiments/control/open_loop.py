@@ -8,9 +8,7 @@ M the cloth's mass), the same for each corner and axis, so ``J Jᵀ = λ I₃`` 
 ``λ = 4 Σ_k w_k² / M²``, ``w_k = dt² Σ_{n in interval k} (T − n)``. The step ``u ← u − ∇L / λ``
 is then the Gauss–Newton step: it puts the contact-free final centre of mass on the target in
 one iteration. Contacts make the gradient locally huge (1e3–1e9 × the flight value where the
-cloth grazes an edge), so each entry's step is clipped to a bound that starts at ``step_limit``
-and shrinks where a step made the loss worse (:mod:`~clothgrad.experiments.control.step_bound`:
-the next try steps from the best controls so far).
+cloth grazes an edge), so each entry's step is clipped to ``step_limit``.
 
 The start is the gravity-compensating force (each corner pulls up with a quarter of the cloth's
 weight): from rest on the table (zero forces) the gradient is almost zero, because the table
@@ -24,7 +22,6 @@ import time
 import torch
 from tqdm import tqdm
 
-from clothgrad.experiments.control.step_bound import StepBound
 from clothgrad.experiments.control.task import CORNER_NODES, BasketTask, MethodResult
 
 
@@ -63,28 +60,27 @@ def optimize_controls(
 ) -> MethodResult:
     """Optimize the piecewise-constant corner forces [K, 4, 3] N by gradient descent on ``task.loss``.
 
-    One sample is one rollout, with its backward pass where it is accepted (a rejected one
-    needs none: the next try reuses the best controls' gradient). The loop stops when a rollout's error is
+    One sample is one rollout with its backward pass. The loop stops when a rollout's error is
     at most ``success_error`` or after ``budget`` samples; the best rollout is reported.
 
     Args:
         task: The task (its settings fix K and the horizon).
         budget: Most samples (rollouts).
-        step_limit: Largest change of one control per iteration [N] (the step bound's start).
+        step_limit: Largest change of one control per iteration [N].
         success_error: Stop once the metric is at most this.
         initial_controls: Start [K, 4, 3] N (default: :func:`hover_controls`).
         progress: Show a progress bar.
     """
     if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
         raise ValueError(f"budget must be a positive int, got {budget!r}")
-    bound = StepBound(step_limit)
+    if not (step_limit > 0):
+        raise ValueError(f"step_limit must be positive, got {step_limit}")
     start = hover_controls(task) if initial_controls is None else initial_controls
     controls = start.detach().clone().requires_grad_(True)
     step_size = free_flight_step(task)
     clock = time.perf_counter()
-    curve, losses, gradient_norms, accepted, bounds = [], [], [], [], []
+    curve, losses, gradient_norms = [], [], []
     best = None
-    base, step = None, None  # the accepted controls and their full (unclipped) step
     bar = tqdm(range(1, budget + 1), desc="ours (open loop)", unit="sample", disable=not progress)
     for sample in bar:
         positions = task.rollout_open_loop(controls)
@@ -97,13 +93,10 @@ def optimize_controls(
         bar.set_postfix(error=f"{error:.3f}", best=f"{best[0]:.3f}")
         if error <= success_error:
             break
-        accepted.append(bound.update(losses[-1]))
-        if accepted[-1]:
-            (gradient,) = torch.autograd.grad(loss, controls)
-            gradient_norms.append(float(gradient.norm()))
-            base, step = controls.detach().clone(), -step_size * gradient
-        bounds.append(bound.value)
-        controls = (base + step.clamp(-bound.value, bound.value)).requires_grad_(True)
+        (gradient,) = torch.autograd.grad(loss, controls)
+        gradient_norms.append(float(gradient.norm()))
+        with torch.no_grad():
+            controls -= (step_size * gradient).clamp(-step_limit, step_limit)
     bar.close()
     error, samples, positions, best_controls = best
     return MethodResult(
@@ -114,6 +107,6 @@ def optimize_controls(
         wall_s=time.perf_counter() - clock,
         curve=curve,
         positions=positions,
-        details={"losses": losses, "gradient_norms": gradient_norms, "accepted": accepted, "step_bounds": bounds,
-                 "step_size": step_size, "step_limit": step_limit, "controls": best_controls.tolist()},
+        details={"losses": losses, "gradient_norms": gradient_norms, "step_size": step_size,
+                 "step_limit": step_limit, "controls": best_controls.tolist()},
     )
