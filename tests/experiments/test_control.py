@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from clothgrad.errors import SimulationError
 from clothgrad.experiments.control import BasketTask, TaskSettings
 from clothgrad.experiments.control.fc_policy import FCPolicy, force_space_step, make_policy, train_fc_policy
 from clothgrad.experiments.control.open_loop import optimize_controls
@@ -101,6 +102,42 @@ def test_open_loop_loss_decreases():
     assert len(losses) == 3 and len(result.details["gradient_norms"]) == 3
     assert losses[2] < losses[1] < losses[0]
     assert result.error == min(e for _, e in result.curve)
+
+
+class _RunawayFromSecondRollout(BasketTask):
+    """The task whose simulator stops every rollout after the first (as at a runaway velocity)."""
+
+    def __init__(self, settings: TaskSettings):
+        super().__init__(settings)
+        self.rollouts = 0
+
+    def _count(self) -> None:
+        self.rollouts += 1
+        if self.rollouts > 1:
+            raise SimulationError(3, "runaway velocity 1e+03 m/s > max_speed 1e+03 m/s")
+
+    def rollout_open_loop(self, controls):
+        self._count()
+        return super().rollout_open_loop(controls)
+
+    def rollout_closed_loop(self, policy):
+        self._count()
+        return super().rollout_closed_loop(policy)
+
+
+@pytest.mark.parametrize("method", ["ours", "ours_fc"])
+def test_a_simulation_failure_ends_training_with_the_best_rollout_before_it(method: str):
+    """A rollout the simulator stops ends the training; the result is the best rollout before it
+    and names the failure. A failure of the very first rollout is raised."""
+    train = optimize_controls if method == "ours" else train_fc_policy
+    task = _RunawayFromSecondRollout(TABLE_CONTACT)
+    result = train(task, budget=5, success_error=0.0, progress=False)
+    assert result.samples == 1 and [s for s, _ in result.curve] == [1]
+    assert result.details["simulation_failure"].startswith("sample 2: ")
+    assert "runaway velocity" in result.details["simulation_failure"]
+    task.rollouts = 1
+    with pytest.raises(SimulationError, match="runaway"):
+        train(task, budget=5, success_error=0.0, progress=False)
 
 
 def _free_flight(task: BasketTask) -> BasketTask:

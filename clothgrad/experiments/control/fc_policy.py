@@ -64,6 +64,7 @@ from torch import nn
 from tqdm import tqdm
 
 from clothgrad import State
+from clothgrad.errors import SimulationError
 from clothgrad.experiments.control.open_loop import free_flight_step, hover_controls
 from clothgrad.experiments.control.task import CORNER_NODES, BasketTask, MethodResult
 
@@ -202,7 +203,9 @@ def train_fc_policy(
     """Train the policy (:func:`make_policy`) through the simulator by force-space Gauss–Newton steps.
 
     One sample is one rollout with the policy in the loop and its backward pass. Stops at
-    ``success_error`` or after ``budget`` samples; the best rollout is reported.
+    ``success_error`` or after ``budget`` samples; the best rollout is reported. A rollout that
+    the simulator stops (``SimulationError``, e.g. a runaway) ends the training: the best
+    rollout before it is reported, the failure in ``details["simulation_failure"]``.
 
     Args:
         task: The task (its settings fix the policy's queries and the horizon).
@@ -227,6 +230,7 @@ def train_fc_policy(
     clock = time.perf_counter()
     curve, losses, gradient_norms, fit_residuals = [], [], [], []
     best = None
+    simulation_failure = None
     bar = tqdm(range(1, budget + 1), desc="ours + FC", unit="sample", disable=not progress)
     for sample in bar:
         # a zero offset on each query's forces: its gradient is ∂L/∂F_q
@@ -242,7 +246,13 @@ def train_fc_policy(
             forces[query] = output.detach()
             return output
 
-        positions = task.rollout_closed_loop(controller)
+        try:
+            positions = task.rollout_closed_loop(controller)
+        except SimulationError as failure:  # the training ran away: keep what it found
+            if best is None:
+                raise
+            simulation_failure = f"sample {sample}: {failure}"
+            break
         loss = task.loss(positions)
         error = task.error(positions)
         curve.append([sample, error])
@@ -268,6 +278,7 @@ def train_fc_policy(
         curve=curve,
         positions=positions,
         details={
+            "simulation_failure": simulation_failure,
             "losses": losses, "gradient_norms": gradient_norms, "fit_residuals": fit_residuals,
             "step_size": step_size, "step_limit": step_limit, "damping": damping,
             "position_scale_m": policy.position_scale, "velocity_scale_m_per_s": policy.velocity_scale,

@@ -22,6 +22,7 @@ import time
 import torch
 from tqdm import tqdm
 
+from clothgrad.errors import SimulationError
 from clothgrad.experiments.control.task import CORNER_NODES, BasketTask, MethodResult
 
 
@@ -61,7 +62,9 @@ def optimize_controls(
     """Optimize the piecewise-constant corner forces [K, 4, 3] N by gradient descent on ``task.loss``.
 
     One sample is one rollout with its backward pass. The loop stops when a rollout's error is
-    at most ``success_error`` or after ``budget`` samples; the best rollout is reported.
+    at most ``success_error`` or after ``budget`` samples; the best rollout is reported. A
+    rollout that the simulator stops (``SimulationError``, e.g. a runaway) ends the training:
+    the best rollout before it is reported, the failure in ``details["simulation_failure"]``.
 
     Args:
         task: The task (its settings fix K and the horizon).
@@ -81,9 +84,16 @@ def optimize_controls(
     clock = time.perf_counter()
     curve, losses, gradient_norms = [], [], []
     best = None
+    simulation_failure = None
     bar = tqdm(range(1, budget + 1), desc="ours (open loop)", unit="sample", disable=not progress)
     for sample in bar:
-        positions = task.rollout_open_loop(controls)
+        try:
+            positions = task.rollout_open_loop(controls)
+        except SimulationError as failure:  # the training ran away: keep what it found
+            if best is None:
+                raise
+            simulation_failure = f"sample {sample}: {failure}"
+            break
         loss = task.loss(positions)
         error = task.error(positions)
         curve.append([sample, error])
@@ -107,6 +117,6 @@ def optimize_controls(
         wall_s=time.perf_counter() - clock,
         curve=curve,
         positions=positions,
-        details={"losses": losses, "gradient_norms": gradient_norms, "step_size": step_size,
-                 "step_limit": step_limit, "controls": best_controls.tolist()},
+        details={"simulation_failure": simulation_failure, "losses": losses, "gradient_norms": gradient_norms,
+                 "step_size": step_size, "step_limit": step_limit, "controls": best_controls.tolist()},
     )
