@@ -68,7 +68,7 @@ def test_bench_physics_writes_documented_json(tmp_path: Path):
     case_keys = {
         "name", "vertices", "forward_s_mean", "forward_s_std", "forward_backward_s_per_step",
         "backward_over_forward", "first_call_s", "assembly_s", "analysis_s", "factorization_s", "solve_s",
-        "backward_s_per_step",
+        "backward_s_per_step", "first_forward_backward_s_per_step",
     }
     assert all(case_keys <= case.keys() for case in result["cases"])
     for case in result["cases"]:

@@ -16,8 +16,11 @@ Per case, in a fresh :class:`~clothgrad.Simulator`:
   ``solve_s`` and ``assembly_s`` (the rest of the implicit step: forces, blocks, assembly);
 - ``forward_backward_s_per_step``: a ``rollout(steps)`` with ``params.density`` and
   ``params.stretching`` requiring grad, loss ``positions.square().mean()``, ``backward()``; the
-  total time divided by ``steps``;
-- ``backward_over_forward``: in that same run, the time of ``backward()`` over the time of the
+  total time divided by ``steps``. Measured on the second such rollout, as in an optimization
+  loop: each recorded step keeps its own Cholesky factor for the adjoint solve, and the first
+  rollout makes (symbolically analyses) those factor objects, later ones reuse them;
+  ``first_forward_backward_s_per_step`` is the same for the first rollout;
+- ``backward_over_forward``: in the second run, the time of ``backward()`` over the time of the
   recording forward rollout; ``backward_s_per_step`` that backward time per step.
 
 ``threads`` runs everything with that many threads in torch and the BLAS libraries (the JSON's
@@ -53,6 +56,7 @@ _TABLE_COLUMNS = (
     ("factorization_s", "factor", "{:.4f}"),
     ("solve_s", "solve", "{:.4f}"),
     ("forward_backward_s_per_step", "fwd+bwd [s/step]", "{:.4f}"),
+    ("first_forward_backward_s_per_step", "1st fwd+bwd", "{:.4f}"),
     ("backward_s_per_step", "bwd", "{:.4f}"),
     ("backward_over_forward", "bwd/fwd", "{:.2f}"),
 )
@@ -156,7 +160,7 @@ def _time_case(scene: Scene, *, steps: int, dtype: torch.dtype) -> dict[str, Any
         first_call_s = time.perf_counter() - start
         forward = _forward_step_times(sim, steps)
         split = physics_split(sim.stats())
-    forward_s, backward_s = _forward_backward_times(sim, steps)
+    (first_forward_s, first_backward_s), (forward_s, backward_s) = _forward_backward_times(sim, steps)
     return {
         "name": scene.name,
         "vertices": sim.num_vertices,
@@ -166,6 +170,7 @@ def _time_case(scene: Scene, *, steps: int, dtype: torch.dtype) -> dict[str, Any
         "forward_s_std": statistics.stdev(forward) if len(forward) > 1 else 0.0,
         **split,
         "forward_backward_s_per_step": (forward_s + backward_s) / steps,
+        "first_forward_backward_s_per_step": (first_forward_s + first_backward_s) / steps,
         "backward_s_per_step": backward_s / steps,
         "backward_over_forward": backward_s / forward_s,
     }
@@ -199,10 +204,11 @@ def _forward_step_times(sim: Simulator, steps: int) -> list[float]:
     return times
 
 
-def _forward_backward_times(sim: Simulator, steps: int) -> tuple[float, float]:
-    """Seconds of a recording ``rollout(steps)`` and of its ``backward()``, after a warm-up."""
+def _forward_backward_times(sim: Simulator, steps: int) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Seconds of a recording ``rollout(steps)`` and of its ``backward()``, after a warm-up, for
+    the first such rollout and for a second one (module docstring)."""
     _recorded_rollout_times(sim, 1)  # warms up the adjoint kernels
-    return _recorded_rollout_times(sim, steps)
+    return _recorded_rollout_times(sim, steps), _recorded_rollout_times(sim, steps)
 
 
 def _recorded_rollout_times(sim: Simulator, steps: int) -> tuple[float, float]:
