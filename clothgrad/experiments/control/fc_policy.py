@@ -41,6 +41,12 @@ it in two parts, each clipped to ``±step_limit`` per entry as the open-loop con
 
   (``J' J'ᵀ`` is the network's tangent kernel on the visited states, in closed form).
 
+The damping decides how fast the feedback may change, and it is chosen by measurement on the
+basket task (700 steps, budget 60): with ``damping`` 0.1 the loss grew from 9 m² to 8e6 m² and
+the 42nd rollout ran away (best 136 %), with 1 the 26th ran away (best 182 %), with 10 (the
+default: the fit realizes about a tenth of the rest per step, the constant part all of it) the
+loss stayed under ~4000 m² and training reached 8.0 % after 38 samples.
+
 Clipping after the split matters: where the cloth touches something, one query's gradient can
 be 1e6 × the others'; the open-loop method sums an interval's gradient before clipping, and so
 does the mean here, while clipping each query first and averaging turned such a step into a
@@ -195,7 +201,7 @@ def train_fc_policy(
     *,
     budget: int = 100,
     step_limit: float = 0.1,
-    damping: float = 0.1,
+    damping: float = 10.0,
     success_error: float = 0.1,
     seed: int = 0,
     progress: bool = True,
