@@ -18,7 +18,7 @@ import clothgrad as cg
 from clothgrad.cli import main
 from clothgrad.experiments.material import EstimationSettings, run_material_experiment
 from clothgrad.experiments.material.baseline import physical_estimate
-from clothgrad.experiments.material.estimators import HorizonLoss, _central_differences, estimate_sgd
+from clothgrad.experiments.material.estimators import HorizonLoss, _central_differences, estimate_lbfgs, estimate_sgd
 from clothgrad.experiments.material.metrics import parameter_errors, relative_error, trajectory_error
 from clothgrad.experiments.material.observations import simulate_observation
 from clothgrad.experiments.material.parametrization import AsinhMaterial
@@ -229,3 +229,17 @@ def test_sgd_rejects_uphill_steps_and_blow_ups():
     assert final == best < 0.5 * run.history[0]["loss"]
     with pytest.raises(cg.SimulationError):
         estimate_sgd(_QuadraticLoss(blow_up_at=1), settings)
+
+
+def test_lbfgs_restarts_from_the_last_iterate_after_a_blow_up():
+    """L-BFGS on a quadratic: a line-search trial that blows up is recorded as a failed
+    iteration, the run goes on from the last iterate and still lowers the loss; a blow-up of
+    the very first evaluation is raised."""
+    settings = EstimationSettings(frames_input=1, max_iterations=8)
+    run = estimate_lbfgs(_QuadraticLoss(blow_up_at=4), settings, gradient="autograd")
+    failed = [entry for entry in run.history if entry["loss"] is None]
+    assert len(failed) == 1 and "runaway velocity" in failed[0]["failure"]
+    assert len(run.history) == 8 and run.history[-1]["loss"] is not None
+    assert float(_QuadraticLoss()(run.theta, 1)) < 0.5 * run.history[0]["loss"]
+    with pytest.raises(cg.SimulationError):
+        estimate_lbfgs(_QuadraticLoss(blow_up_at=1), settings, gradient="autograd")

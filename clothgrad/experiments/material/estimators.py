@@ -211,7 +211,10 @@ def estimate_lbfgs(
     With ``gradient="fd"`` (the baseline of Wang et al.) each loss evaluation costs 2 · 40 + 1
     simulations by central differences (no autograd); with ``"autograd"`` one simulation and its
     backward pass (the simulator's exact gradient). The L-BFGS memory starts afresh with each new
-    horizon (a new loss).
+    horizon (a new loss). A line-search trial whose simulation blows up (``SimulationError``) is
+    recorded as a failed iteration (loss ``None``, the error kept); the run goes back to the
+    last iterate with a fresh memory, whose first step is a short gradient step; after two in a
+    row the run stops there. A blow-up of the very first evaluation is raised.
     """
     if gradient not in ("fd", "autograd"):
         raise ValueError(f"gradient must be 'fd' or 'autograd', got {gradient!r}")
@@ -219,7 +222,7 @@ def estimate_lbfgs(
     schedule = _Schedule(settings)
     run = EstimationRun(theta=theta)
     clock, cpu = time.perf_counter(), time.process_time()
-    horizon, optimizer = None, None
+    horizon, optimizer, blown_up = None, None, False
     while True:
         if schedule.horizon != horizon:
             horizon = schedule.horizon
@@ -242,7 +245,21 @@ def estimate_lbfgs(
             first.append(value)
             return torch.tensor(value / settings.loss_unit, dtype=theta.dtype)
 
-        optimizer.step(closure)
+        try:
+            optimizer.step(closure)
+        except SimulationError as error:  # a line-search trial blew up
+            if not run.history:
+                raise
+            with torch.no_grad():
+                theta.copy_(start)
+            _record(run, loss, start, horizon, None, clock, failure=str(error))
+            if blown_up:
+                run.stop_reason = f"two blow-ups in a row: {error}"
+                break
+            blown_up = True
+            horizon = None  # back to the last iterate with a fresh memory: a short gradient step next
+            continue
+        blown_up = False
         _record(run, loss, start, horizon, first[0], clock)
         if progress is not None:
             progress(run.history[-1])
