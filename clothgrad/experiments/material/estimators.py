@@ -222,9 +222,9 @@ def estimate_lbfgs(
     schedule = _Schedule(settings)
     run = EstimationRun(theta=theta)
     clock, cpu = time.perf_counter(), time.process_time()
-    horizon, optimizer, blown_up = None, None, False
+    horizon, optimizer = None, None
     while True:
-        if schedule.horizon != horizon:
+        if optimizer is None or schedule.horizon != horizon:
             horizon = schedule.horizon
             optimizer = torch.optim.LBFGS(
                 [theta], lr=settings.lbfgs_learning_rate, max_iter=1, max_eval=1 + settings.lbfgs_line_search,
@@ -250,16 +250,15 @@ def estimate_lbfgs(
         except SimulationError as error:  # a line-search trial blew up
             if not run.history:
                 raise
+            again = run.history[-1]["loss"] is None  # the last iteration blew up too
             with torch.no_grad():
                 theta.copy_(start)
             _record(run, loss, start, horizon, None, clock, failure=str(error))
-            if blown_up:
+            if again:
                 run.stop_reason = f"two blow-ups in a row: {error}"
                 break
-            blown_up = True
-            horizon = None  # back to the last iterate with a fresh memory: a short gradient step next
+            optimizer = None  # back to the last iterate with a fresh memory: a short gradient step next
             continue
-        blown_up = False
         _record(run, loss, start, horizon, first[0], clock)
         if progress is not None:
             progress(run.history[-1])
