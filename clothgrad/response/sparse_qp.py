@@ -89,6 +89,14 @@ _REFINEMENTS = 10
 _REFINED = 1e-14
 """Iterative refinement of a Newton step stops at this residual relative to its right-hand side
 (or at 1e-3 of the current relative KKT residual, if larger)."""
+_PREDICTOR_ACCURACY = 1e-2
+"""The predictor (affine) step only sets the centering and the corrector's second-order term: it is
+refined to this share of its right-hand side (10,300 instead of 15,700 solves and the same 1,930
+iterations on 48 zone QPs of the diffsim 64 × 64 pyramid's steps 0–4)."""
+_STAGNATION = 1e-2
+"""Refinement also stops when a round cuts the residual less than this many times: it has then
+reached a rounding floor (1e-8 to 1e-4 relative on the pyramid's zones, where 168 of 934 Newton
+steps of 12 zone QPs used to run all ``_REFINEMENTS`` rounds without gaining anything)."""
 _STEP_TO_BOUNDARY = 0.995
 _ACTIVE_RATIO = 1e3
 """An active constraint's multiplier exceeds its slack this many times (both relative; see ``_active_set``)."""
@@ -355,27 +363,30 @@ def _interior_point(
         # an inexact Newton step is enough far from the solution
         accuracy = max(_REFINED, 1e-3 * residuals[-1])
 
-        def newton(complementarity: np.ndarray):
+        def newton(complementarity: np.ndarray, accuracy: float):
             # W dz + Gᵀ dλ = −r_d,  G dz − (S/Λ) dλ = −r_p + r_c/λ,  ds = −r_p − G dz
             b1, b2 = -dual, -primal + complementarity / lam
-            size1, size2 = accuracy * np.abs(b1).max(), accuracy * np.abs(b2).max()
+            tiny = np.finfo(np.float64).tiny
+            size1, size2 = max(accuracy * np.abs(b1).max(), tiny), max(accuracy * np.abs(b2).max(), tiny)
             dz, dl = np.zeros(n), np.zeros(m)
             e1, e2 = b1, b2
+            error = np.inf
             for _ in range(_REFINEMENTS):
                 cz = normal.solve(e1 + Gt @ (weights * e2))
                 dz += cz
                 dl += weights * (G @ cz - e2)
                 e1 = b1 - w * dz - Gt @ dl
                 e2 = b2 - G @ dz + slack_ratio * dl
-                if np.abs(e1).max() <= size1 and np.abs(e2).max() <= size2:
+                previous, error = error, max(np.abs(e1).max() / size1, np.abs(e2).max() / size2)
+                if error <= 1.0 or error > _STAGNATION * previous:
                     break
             return dz, dl, -primal - G @ dz
 
-        dz, dl, ds = newton(lam * s)
+        dz, dl, ds = newton(lam * s, max(accuracy, _PREDICTOR_ACCURACY))
         step = min(_step_to_boundary(s, ds), _step_to_boundary(lam, dl))
         mu_affine = (s + step * ds) @ (lam + step * dl) / m
         sigma = (mu_affine / mu) ** 3
-        dz, dl, ds = newton(lam * s + dl * ds - sigma * mu)
+        dz, dl, ds = newton(lam * s + dl * ds - sigma * mu, accuracy)
         # close to the solution the full step is nearly safe; a fixed fraction would stall there
         fraction = _STEP_TO_BOUNDARY if mu > 1e-8 * mu_start else 1.0 - 1e-5
         step = fraction * min(_step_to_boundary(s, ds), _step_to_boundary(lam, dl))
