@@ -360,9 +360,10 @@ def _add_experiment_material(experiments: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--fabrics", nargs="+", choices=FABRICS, default=None,
                         help="true fabrics (default: all 10; --quick: gray-interlock)")
-    parser.add_argument("--methods", nargs="+", choices=("ours", "lbfgs_fd", "baseline", "ours_lbfgs"),
+    parser.add_argument("--methods", nargs="+", choices=("ours", "lbfgs_fd", "baseline", "ours_lbfgs", "ours_adam"),
                         default=["ours", "lbfgs_fd", "baseline"],
-                        help="the paper's three (default), and ours_lbfgs: L-BFGS on the simulator's gradients")
+                        help="the paper's three (default), and ours_lbfgs / ours_adam: L-BFGS / Adam on the "
+                        "simulator's gradients")
     parser.add_argument("--dialect", choices=("arcsim", "diffsim"), default="arcsim")
     parser.add_argument("--observed-frames", type=Path, default=None, metavar="DIR",
                         help="read observations from 0000_00.obj, 0001_00.obj, ... (or frame_0000.obj, ...) "

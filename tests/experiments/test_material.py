@@ -18,7 +18,9 @@ import clothgrad as cg
 from clothgrad.cli import main
 from clothgrad.experiments.material import EstimationSettings, run_material_experiment
 from clothgrad.experiments.material.baseline import physical_estimate
-from clothgrad.experiments.material.estimators import HorizonLoss, _central_differences, estimate_lbfgs, estimate_sgd
+from clothgrad.experiments.material.estimators import (
+    HorizonLoss, _central_differences, estimate_adam, estimate_lbfgs, estimate_sgd,
+)
 from clothgrad.experiments.material.metrics import parameter_errors, relative_error, trajectory_error
 from clothgrad.experiments.material.observations import simulate_observation
 from clothgrad.experiments.material.parametrization import AsinhMaterial
@@ -243,3 +245,20 @@ def test_lbfgs_restarts_from_the_last_iterate_after_a_blow_up():
     assert float(_QuadraticLoss()(run.theta, 1)) < 0.5 * run.history[0]["loss"]
     with pytest.raises(cg.SimulationError):
         estimate_lbfgs(_QuadraticLoss(blow_up_at=1), settings, gradient="autograd")
+
+
+def test_adam_recovers_from_a_blow_up_and_returns_its_best_point():
+    """Adam on a quadratic whose 40 curvatures span a decade (the per-entry scaling it is there
+    for): a blow-up is recorded (loss None) and the run goes on from the last point that
+    simulated; the estimate is the lowest loss seen, far below the start; a blow-up of the very
+    first evaluation is raised."""
+    settings = EstimationSettings(frames_input=1, max_iterations=60, adam_learning_rate=0.05)
+    run = estimate_adam(_QuadraticLoss(blow_up_at=6), settings)
+    failed = [entry for entry in run.history if entry["loss"] is None]
+    assert len(failed) == 1 and "runaway velocity" in failed[0]["failure"] and failed[0]["iteration"] == 5
+    assert run.history[6]["density"] == run.history[4]["density"]  # back to the last point that simulated
+    best = min(entry["loss"] for entry in run.history if entry["loss"] is not None)
+    final = float(_QuadraticLoss()(run.theta, 1))
+    assert final == best < 0.05 * run.history[0]["loss"]
+    with pytest.raises(cg.SimulationError):
+        estimate_adam(_QuadraticLoss(blow_up_at=1), settings)

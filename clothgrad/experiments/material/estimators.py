@@ -1,7 +1,7 @@
 """The optimizers of material estimation: ours (SGD with momentum on gradients through the
 simulator, the paper's), L-BFGS on central finite differences (the paper's baseline of Wang et
-al.) and L-BFGS on the simulator's gradients, all with the same loss, horizon schedule and budget
-(paper §4.2).
+al.), and, beyond the paper, L-BFGS and Adam on the simulator's gradients, all with the same
+loss, horizon schedule and budget (paper §4.2).
 
 The loss of a horizon of ``h`` frames is the mean squared vertex distance [m²] between the
 simulated and the observed frames 1 … h, everything simulated from the observed start state.
@@ -51,6 +51,8 @@ class EstimationSettings:
         loss_unit: The optimizers minimize ``loss / loss_unit`` [m²].
         learning_rate, momentum, lr_increase, lr_decrease: Ours: SGD with momentum, bold-driver
             learning rate (in units of θ per loss unit).
+        adam_learning_rate: Adam's step size (in units of θ); ``lr_decrease`` cuts it after a
+            blow-up.
         lbfgs_learning_rate, lbfgs_history, lbfgs_line_search, fd_step: L-BFGS with a strong-Wolfe
             line search of at most ``lbfgs_line_search`` further loss evaluations per iteration,
             on central differences with step ``fd_step`` in θ (a relative step of the parameter).
@@ -69,6 +71,7 @@ class EstimationSettings:
     momentum: float = 0.9
     lr_increase: float = 1.1
     lr_decrease: float = 0.5
+    adam_learning_rate: float = 0.05
     lbfgs_learning_rate: float = 1.0
     lbfgs_history: int = 10
     lbfgs_line_search: int = 5
@@ -82,7 +85,8 @@ class EstimationSettings:
                 raise ValueError(f"EstimationSettings.{name} must be a positive int, got {value!r}")
         if self.max_rollouts is not None and (not isinstance(self.max_rollouts, int) or self.max_rollouts < 1):
             raise ValueError(f"EstimationSettings.max_rollouts must be a positive int or None, got {self.max_rollouts!r}")
-        for name in ("loss_threshold", "loss_tolerance", "loss_unit", "learning_rate", "lbfgs_learning_rate", "fd_step"):
+        for name in ("loss_threshold", "loss_tolerance", "loss_unit", "learning_rate", "adam_learning_rate",
+                     "lbfgs_learning_rate", "fd_step"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"EstimationSettings.{name} must be > 0, got {getattr(self, name)!r}")
         if not 0 <= self.momentum < 1:
@@ -168,17 +172,8 @@ def estimate_sgd(loss: HorizonLoss, settings: EstimationSettings, progress: Prog
     while True:
         horizon = schedule.horizon
         optimizer.zero_grad()
-        try:
-            value = loss(theta, horizon)
-            (value / settings.loss_unit).backward()
-            current = float(value.detach())
-        except SimulationError as error:
-            if accepted is None:
-                raise
-            current = math.inf  # a step into a blow-up is rejected like any other uphill step
-            _record(run, loss, theta, horizon, None, clock, failure=str(error))
-        else:
-            _record(run, loss, theta, horizon, current, clock)
+        # a step into a blow-up (loss inf) is rejected like any other uphill step
+        current = _evaluate(loss, theta, horizon, settings, run, clock, can_fail=accepted is not None)
         if accepted is not None and current > accepted[2]:
             with torch.no_grad():
                 theta.copy_(accepted[0])
@@ -198,6 +193,51 @@ def estimate_sgd(loss: HorizonLoss, settings: EstimationSettings, progress: Prog
         if schedule.horizon != horizon:
             accepted = None  # a longer horizon is a new loss
     run.theta = accepted[0] if accepted is not None else theta.detach().clone()
+    run.wall_s, run.cpu_s = time.perf_counter() - clock, time.process_time() - cpu
+    return run
+
+
+def estimate_adam(loss: HorizonLoss, settings: EstimationSettings, progress: Progress | None = None) -> EstimationRun:
+    """Beyond the paper: Adam (``torch.optim.Adam``) on the simulator's gradient.
+
+    The 40 entries' sensitivities differ by orders of magnitude even on the asinh scale (at the
+    start on gray-interlock, 10 frames: ∂loss/∂θ is 1.7e-3 for the density, 1e-4–5e-4 for the
+    stretching table's first row, 1e-7–6e-6 for the bending table), so one learning rate of
+    SGD hardly moves the bending and the weakly coupled entries; Adam scales each entry's step
+    by its gradient's running RMS. Every loss evaluation takes a step (no rejection); the
+    estimate is the point of lowest loss on the last horizon reached (a longer horizon is a new
+    loss). A step whose simulation blows up (``SimulationError``, recorded with loss ``None``)
+    goes back to the last point that simulated, and the step size is cut by ``lr_decrease``.
+    """
+    theta = loss.material.zeros().requires_grad_(True)
+    optimizer = torch.optim.Adam([theta], lr=settings.adam_learning_rate)
+    schedule = _Schedule(settings)
+    run = EstimationRun(theta=theta)
+    best: tuple[torch.Tensor, float] | None = None
+    last_good: torch.Tensor | None = None
+    clock, cpu = time.perf_counter(), time.process_time()
+    while True:
+        horizon = schedule.horizon
+        optimizer.zero_grad()
+        current = _evaluate(loss, theta, horizon, settings, run, clock, can_fail=last_good is not None)
+        if not math.isinf(current):
+            last_good = theta.detach().clone()
+            if best is None or current < best[1]:
+                best = (last_good, current)
+        if progress is not None:
+            progress(run.history[-1])
+        if schedule.update(current, run, loss):
+            break
+        if math.isinf(current):
+            with torch.no_grad():
+                theta.copy_(last_good)
+            for group in optimizer.param_groups:
+                group["lr"] *= settings.lr_decrease
+            continue
+        optimizer.step()
+        if schedule.horizon != horizon:
+            best = None  # a longer horizon is a new loss
+    run.theta = best[0] if best is not None else last_good  # None only after a blow-up on a new horizon
     run.wall_s, run.cpu_s = time.perf_counter() - clock, time.process_time() - cpu
     return run
 
@@ -269,6 +309,24 @@ def estimate_lbfgs(
     return run
 
 
+def _evaluate(loss: HorizonLoss, theta: torch.Tensor, horizon: int, settings: EstimationSettings, run: EstimationRun,
+              clock: float, *, can_fail: bool) -> float:
+    """One loss evaluation [m²] with its gradient in ``theta.grad`` (in loss units), recorded in
+    the history; ``math.inf`` where the simulation blew up (recorded with loss ``None`` and the
+    error), which is raised instead unless ``can_fail`` (there is a point to go back to)."""
+    try:
+        value = loss(theta, horizon)
+        (value / settings.loss_unit).backward()
+    except SimulationError as error:
+        if not can_fail:
+            raise
+        _record(run, loss, theta, horizon, None, clock, failure=str(error))
+        return math.inf
+    current = float(value.detach())
+    _record(run, loss, theta, horizon, current, clock)
+    return current
+
+
 def _central_differences(loss: HorizonLoss, theta: torch.Tensor, horizon: int, step: float) -> tuple[float, torch.Tensor]:
     """The loss [m²] and its central-difference gradient [40] (2 · 40 + 1 simulations)."""
     with torch.no_grad():
@@ -334,5 +392,6 @@ ESTIMATORS: dict[str, Callable[..., EstimationRun]] = {
     "ours": estimate_sgd,
     "lbfgs_fd": functools.partial(estimate_lbfgs, gradient="fd"),
     "ours_lbfgs": functools.partial(estimate_lbfgs, gradient="autograd"),
+    "ours_adam": estimate_adam,
 }
 """The iterative methods by name."""

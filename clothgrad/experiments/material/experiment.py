@@ -61,7 +61,7 @@ def run_material_experiment(
     Args:
         fabrics: True fabrics (``clothgrad.materials.FABRICS`` names).
         methods: Of ``"ours"``, ``"lbfgs_fd"``, ``"baseline"`` (the paper's, default) and
-            ``"ours_lbfgs"`` (L-BFGS on the simulator's gradients).
+            ``"ours_lbfgs"``, ``"ours_adam"`` (L-BFGS, Adam on the simulator's gradients).
         dialect: ``"arcsim"`` or ``"diffsim"`` (the simulator conventions of observation and
             estimation; the initial guess is the same physical material in both).
         settings: Loss, horizon schedule, budgets, optimizer settings.
@@ -152,7 +152,7 @@ def format_table(result: dict[str, Any]) -> str:
             for method in methods if method in summary
         ]
 
-    order = [m for m in ("baseline", "lbfgs_fd", "ours", "ours_lbfgs") if m in result["summary"]]
+    order = [m for m in ("baseline", "lbfgs_fd", "ours", "ours_lbfgs", "ours_adam") if m in result["summary"]]
     source = "simulated observations" if result["observed_frames"] is None else f"observed frames {result['observed_frames']}"
     lines = [
         f"clothgrad ({result['dialect']} dialect, {len(result['fabrics'])} fabric(s), {source}; this machine):",

@@ -17,9 +17,9 @@ from clothgrad.experiments.material.metrics import PARAMETER_METRICS, parameter_
 from clothgrad.experiments.material.observations import Observation, read_observation, simulate_observation
 from clothgrad.experiments.material.parametrization import AsinhMaterial
 
-METHODS: tuple[str, ...] = ("ours", "lbfgs_fd", "baseline", "ours_lbfgs")
+METHODS: tuple[str, ...] = ("ours", "lbfgs_fd", "baseline", "ours_lbfgs", "ours_adam")
 """The methods: SGD on gradients through the simulator (the paper's), finite-difference L-BFGS,
-the physical estimate, and L-BFGS on the simulator's gradients (beyond the paper)."""
+the physical estimate, and, beyond the paper, L-BFGS and Adam on the simulator's gradients."""
 
 PAPER_METHODS: tuple[str, ...] = ("ours", "lbfgs_fd", "baseline")
 """The paper's three methods (the default)."""
