@@ -113,9 +113,10 @@ class Model:
             [m], [N, 3].
         pattern: Block pattern of the implicit matrix (faces, hinges, diagonal).
         face_blocks, diagonal_blocks: Pattern block of each face vertex pair / each vertex.
-        element_vertex_scatter: Sums per-corner face forces [3F] then hinge forces [4H] into
-            vertices; ``element_block_scatter`` sums face [9F] then hinge [16H] blocks into the
-            pattern; ``face_block_scatter`` face blocks only; ``block_row_scatter`` sums over
+        face_vertex_scatter, hinge_vertex_scatter: Sum per-corner face forces [3F] / hinge forces
+            [4H] into vertices; ``face_block_scatter``, ``hinge_block_scatter`` sum face [9F] /
+            hinge [16H] blocks into the pattern (two sums, not one over a concatenation: at 64²
+            the concatenated blocks are 19 MB copied per step); ``block_row_scatter`` sums over
             block rows (for mat-vecs).
         material: The cloth material (all cloths must share one).
         initial_x, initial_v: Initial positions [m] and velocities [m/s], [V, 3].
@@ -272,10 +273,10 @@ class Model:
         self.block_cols = pattern.cols.to(self.device)
         self.face_blocks = to_device(index[:nf])
         self.diagonal_blocks = to_device(index[nf + nh :])
-        element_vertices = np.concatenate([faces.reshape(-1), hinges.reshape(-1)])
-        self.element_vertex_scatter = Scatter(to_device(element_vertices), v)
-        self.element_block_scatter = Scatter(to_device(index[: nf + nh]), pattern.block_count)
+        self.face_vertex_scatter = Scatter(to_device(faces.flatten()), v)
+        self.hinge_vertex_scatter = Scatter(to_device(hinges.flatten()), v)
         self.face_block_scatter = Scatter(self.face_blocks, pattern.block_count)
+        self.hinge_block_scatter = Scatter(to_device(index[nf : nf + nh]), pattern.block_count)
         self.block_row_scatter = Scatter(self.block_rows, v)
 
     def extended_pattern(self, rows: torch.Tensor, cols: torch.Tensor) -> tuple[BlockPattern, torch.Tensor, torch.Tensor]:

@@ -90,9 +90,10 @@ def implicit_euler_step(
         params.wind_drag, with_jacobian=scene.wind_jacobian,
     )
 
-    force = model.element_vertex_scatter(torch.cat([(stretch_f + wind_f).reshape(-1, 3), bend_f.reshape(-1, 3)]))
-    jx = model.element_block_scatter(torch.cat([stretch_j.reshape(-1, 3, 3), bend_j.reshape(-1, 3, 3)]))
-    damp_f, jv = damping_forces(jx, cols, model.block_row_scatter, v, params.damping)
+    force = model.face_vertex_scatter((stretch_f + wind_f).reshape(-1, 3)) + model.hinge_vertex_scatter(bend_f.reshape(-1, 3))
+    jx = model.face_block_scatter(stretch_j.reshape(-1, 3, 3)) + model.hinge_block_scatter(bend_j.reshape(-1, 3, 3))
+    jx_v = block_matvec(jx, cols, model.block_row_scatter, v)  # of the internal forces, handles below
+    damp_f, jv = damping_forces(jx, jx_v, params.damping)
     force = force + damp_f
     if scene.wind_jacobian:
         jv = jv + model.face_block_scatter(wind_j.reshape(-1, 3, 3))
@@ -105,13 +106,13 @@ def implicit_euler_step(
         force = force.index_add(0, model.handle_nodes, handle_f)
         eye = torch.eye(3, dtype=x.dtype, device=x.device)
         jx = jx.index_add(0, model.diagonal_blocks[model.handle_nodes], handle_c[:, None, None] * eye)
+        jx_v = jx_v.index_add(0, model.handle_nodes, handle_c[:, None] * v[model.handle_nodes])
     if inputs.forces is not None:
         force = force + inputs.forces
 
     eye = torch.eye(3, dtype=x.dtype, device=x.device)
     matrix = -h * jv - (h * h) * jx
     matrix = matrix.index_add(0, model.diagonal_blocks, mass[:, None, None] * eye)
-    jx_v = block_matvec(jx, cols, model.block_row_scatter, v)
     pattern = model.pattern
     if inputs.contacts is not None and inputs.contacts.count:
         contact = _ContactTerms(model, x, v, mass, inputs)
