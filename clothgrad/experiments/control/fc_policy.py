@@ -63,16 +63,13 @@ only through the step size.
 
 from __future__ import annotations
 
-import time
-
 import torch
 from torch import nn
-from tqdm import tqdm
 
 from clothgrad import State
-from clothgrad.errors import SimulationError
 from clothgrad.experiments.control.open_loop import free_flight_step, hover_controls
 from clothgrad.experiments.control.task import CORNER_NODES, BasketTask, MethodResult
+from clothgrad.experiments.control.training import check_positive, train_through_simulator
 
 
 class FCPolicy(nn.Module):
@@ -208,10 +205,9 @@ def train_fc_policy(
 ) -> MethodResult:
     """Train the policy (:func:`make_policy`) through the simulator by force-space Gauss–Newton steps.
 
-    One sample is one rollout with the policy in the loop and its backward pass. Stops at
-    ``success_error`` or after ``budget`` samples; the best rollout is reported. A rollout that
-    the simulator stops (``SimulationError``, e.g. a runaway) ends the training: the best
-    rollout before it is reported, the failure in ``details["simulation_failure"]``.
+    One sample is one rollout with the policy in the loop and its backward pass; the loop
+    (success stop, best rollout, a runaway ending it) is
+    :func:`~clothgrad.experiments.control.training.train_through_simulator`'s.
 
     Args:
         task: The task (its settings fix the policy's queries and the horizon).
@@ -223,71 +219,45 @@ def train_fc_policy(
         seed: Seeds the hidden layer's initialization.
         progress: Show a progress bar.
     """
-    if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
-        raise ValueError(f"budget must be a positive int, got {budget!r}")
-    if not (step_limit > 0):
-        raise ValueError(f"step_limit must be positive, got {step_limit}")
-    if not (damping > 0):
-        raise ValueError(f"damping must be positive, got {damping}")
+    check_positive("step_limit", step_limit)
+    check_positive("damping", damping)
     s = task.settings
     query_count = s.control_steps // s.policy_interval_steps
     step_size = free_flight_step(task, s.policy_interval_steps)
     policy = make_policy(task, seed=seed)
-    clock = time.perf_counter()
-    curve, losses, gradient_norms, fit_residuals = [], [], [], []
-    best = None
-    simulation_failure = None
-    bar = tqdm(range(1, budget + 1), desc="ours + FC", unit="sample", disable=not progress)
-    for sample in bar:
-        # a zero offset on each query's forces: its gradient is ∂L/∂F_q
-        offsets = task.target.new_zeros(query_count, len(CORNER_NODES), 3, requires_grad=True)
-        observations: dict[int, torch.Tensor] = {}  # by query (checkpointing re-runs queries)
-        forces: dict[int, torch.Tensor] = {}
+    gradient_norms: list[float] = []
+    fit_residuals: list[float] = []
+    # a zero offset on each query's forces: its gradient is ∂L/∂F_q
+    offsets = task.target.new_zeros(query_count, len(CORNER_NODES), 3, requires_grad=True)
+    observations: dict[int, torch.Tensor] = {}  # by query (checkpointing re-runs queries)
+    forces: dict[int, torch.Tensor] = {}
 
-        def controller(step: int, state: State) -> torch.Tensor:
-            query = step // s.policy_interval_steps
-            observation = policy.observe(state.x, state.v)
-            observations[query] = observation.detach()
-            output = policy(observation) + offsets[query]
-            forces[query] = output.detach()
-            return output
+    def controller(step: int, state: State) -> torch.Tensor:
+        query = step // s.policy_interval_steps
+        observation = policy.observe(state.x, state.v)
+        observations[query] = observation.detach()
+        output = policy(observation) + offsets[query]
+        forces[query] = output.detach()
+        return output
 
-        try:
-            positions = task.rollout_closed_loop(controller)
-        except SimulationError as failure:  # the training ran away: keep what it found
-            if best is None:
-                raise
-            simulation_failure = f"sample {sample}: {failure}"
-            break
-        loss = task.loss(positions)
-        error = task.error(positions)
-        curve.append([sample, error])
-        losses.append(float(loss.detach()))
-        if best is None or error < best[0]:
-            best = (error, sample, positions.detach(), torch.stack([forces[q] for q in range(query_count)]))
-        bar.set_postfix(loss=f"{losses[-1]:.3g}", error=f"{error:.3f}", best=f"{best[0]:.3f}")
-        if error <= success_error:
-            break
+    def rollout() -> tuple[torch.Tensor, torch.Tensor]:
+        positions = task.rollout_closed_loop(controller)
+        return positions, torch.stack([forces[q] for q in range(query_count)])
+
+    def improve(loss: torch.Tensor) -> None:
         force_gradient, *parameter_gradients = torch.autograd.grad(loss, [offsets, *policy.parameters()])
         gradient_norms.append(float(torch.cat([g.reshape(-1) for g in parameter_gradients]).norm()))
         visited = torch.stack([observations[q] for q in range(query_count)])
         step = -step_size * force_gradient
         fit_residuals.append(force_space_step(policy, visited, step, step_limit=step_limit, damping=damping))
-    bar.close()
-    error, samples, positions, best_forces = best
-    return MethodResult(
-        error=error,
-        samples=samples,
-        env_steps=len(curve) * query_count,
-        simulated_steps=len(curve) * s.horizon_steps,
-        wall_s=time.perf_counter() - clock,
-        curve=curve,
-        positions=positions,
+
+    return train_through_simulator(
+        task, name="ours + FC", budget=budget, success_error=success_error, rollout=rollout, improve=improve,
+        controls_key="forces", env_steps_per_sample=query_count, progress=progress,
         details={
-            "simulation_failure": simulation_failure,
-            "losses": losses, "gradient_norms": gradient_norms, "fit_residuals": fit_residuals,
+            "gradient_norms": gradient_norms, "fit_residuals": fit_residuals,
             "step_size": step_size, "step_limit": step_limit, "damping": damping,
             "position_scale_m": policy.position_scale, "velocity_scale_m_per_s": policy.velocity_scale,
-            "parameters": sum(p.numel() for p in policy.parameters()), "forces": best_forces.tolist(),
+            "parameters": sum(p.numel() for p in policy.parameters()),
         },
     )

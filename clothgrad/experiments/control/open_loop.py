@@ -17,13 +17,10 @@ holds the cloth and the friction makes it crawl (Adam moved it 1 cm per sample).
 
 from __future__ import annotations
 
-import time
-
 import torch
-from tqdm import tqdm
 
-from clothgrad.errors import SimulationError
 from clothgrad.experiments.control.task import CORNER_NODES, BasketTask, MethodResult
+from clothgrad.experiments.control.training import check_positive, train_through_simulator
 
 
 def free_flight_step(task: BasketTask, interval_steps: int | None = None) -> float:
@@ -61,10 +58,8 @@ def optimize_controls(
 ) -> MethodResult:
     """Optimize the piecewise-constant corner forces [K, 4, 3] N by gradient descent on ``task.loss``.
 
-    One sample is one rollout with its backward pass. The loop stops when a rollout's error is
-    at most ``success_error`` or after ``budget`` samples; the best rollout is reported. A
-    rollout that the simulator stops (``SimulationError``, e.g. a runaway) ends the training:
-    the best rollout before it is reported, the failure in ``details["simulation_failure"]``.
+    The loop (samples, success stop, best rollout, a runaway ending it) is
+    :func:`~clothgrad.experiments.control.training.train_through_simulator`'s.
 
     Args:
         task: The task (its settings fix K and the horizon).
@@ -74,49 +69,23 @@ def optimize_controls(
         initial_controls: Start [K, 4, 3] N (default: :func:`hover_controls`).
         progress: Show a progress bar.
     """
-    if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
-        raise ValueError(f"budget must be a positive int, got {budget!r}")
-    if not (step_limit > 0):
-        raise ValueError(f"step_limit must be positive, got {step_limit}")
+    check_positive("step_limit", step_limit)
     start = hover_controls(task) if initial_controls is None else initial_controls
     controls = start.detach().clone().requires_grad_(True)
     step_size = free_flight_step(task)
-    clock = time.perf_counter()
-    curve, losses, gradient_norms = [], [], []
-    best = None
-    simulation_failure = None
-    bar = tqdm(range(1, budget + 1), desc="ours (open loop)", unit="sample", disable=not progress)
-    for sample in bar:
-        try:
-            positions = task.rollout_open_loop(controls)
-        except SimulationError as failure:  # the training ran away: keep what it found
-            if best is None:
-                raise
-            simulation_failure = f"sample {sample}: {failure}"
-            break
-        loss = task.loss(positions)
-        error = task.error(positions)
-        curve.append([sample, error])
-        losses.append(float(loss.detach()))
-        if best is None or error < best[0]:
-            best = (error, sample, positions.detach(), controls.detach().clone())
-        bar.set_postfix(error=f"{error:.3f}", best=f"{best[0]:.3f}")
-        if error <= success_error:
-            break
+    gradient_norms: list[float] = []
+
+    def rollout() -> tuple[torch.Tensor, torch.Tensor]:
+        return task.rollout_open_loop(controls), controls.detach().clone()
+
+    def improve(loss: torch.Tensor) -> None:
         (gradient,) = torch.autograd.grad(loss, controls)
         gradient_norms.append(float(gradient.norm()))
         with torch.no_grad():
-            controls -= (step_size * gradient).clamp(-step_limit, step_limit)
-    bar.close()
-    error, samples, positions, best_controls = best
-    return MethodResult(
-        error=error,
-        samples=samples,
-        env_steps=0,
-        simulated_steps=len(curve) * task.settings.horizon_steps,
-        wall_s=time.perf_counter() - clock,
-        curve=curve,
-        positions=positions,
-        details={"simulation_failure": simulation_failure, "losses": losses, "gradient_norms": gradient_norms,
-                 "step_size": step_size, "step_limit": step_limit, "controls": best_controls.tolist()},
+            controls.sub_((step_size * gradient).clamp(-step_limit, step_limit))
+
+    return train_through_simulator(
+        task, name="ours (open loop)", budget=budget, success_error=success_error, rollout=rollout,
+        improve=improve, controls_key="controls", progress=progress,
+        details={"gradient_norms": gradient_norms, "step_size": step_size, "step_limit": step_limit},
     )
