@@ -92,6 +92,8 @@ class QPSolution:
     active: np.ndarray
     iterations: int
     kkt_residual: float
+    working: np.ndarray | None = None
+    """Sparse solves: the rows [m] (bool) of the final working set (all rows without a guess)."""
 
 
 @dataclass(frozen=True)
