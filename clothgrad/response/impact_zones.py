@@ -35,7 +35,7 @@ from clothgrad.collision.proximity import closest_points
 from clothgrad.errors import SimulationError
 from clothgrad.response.constraints import ImpactGeometry, impact_geometry, zone_constraints
 from clothgrad.response.qp import DENSE_ENTRY_LIMIT, QPError, zone_qp
-from clothgrad.response.sparse_qp import SPARSE_MAX_ITERATIONS, WarmStart, sparse_zone_qp
+from clothgrad.response.sparse_qp import SPARSE_MAX_ITERATIONS, sparse_zone_qp
 
 DENSE_QP_ENTRIES = 1_000_000
 """Largest ``m · n`` (entries of a zone's dense ``G``) solved by the dense methods; larger zones
@@ -173,7 +173,6 @@ def resolve_impacts(
     geometry: list[ImpactGeometry] = []
     seen: set[tuple[bool, int, int]] = set()
     solved: dict[bytes, torch.Tensor] = {}
-    working_impacts = np.zeros(0, dtype=bool)
     rigid = torch.zeros(vertex_count, dtype=torch.bool, device=x0.device)
     previous_end: torch.Tensor | None = None
     pending_vertices = torch.zeros(0, dtype=torch.int64, device=x0.device)
@@ -204,12 +203,11 @@ def resolve_impacts(
         stats.impacts = impacts.count
         zones = _zones(impacts, vertex_count)
         stats.zones = len(zones)
-        working_impacts = np.concatenate([working_impacts, np.zeros(impacts.count - working_impacts.size, dtype=bool)])
         clock = time.perf_counter()
         try:
             z = _solve_zones(
                 x0, x_tilde, z.detach(), zones, impacts, ImpactGeometry.concatenate(geometry), obstacle1, mass,
-                settings, stats, solved, rigid, working_impacts,
+                settings, stats, solved, rigid,
             )
         except _ZoneQPFailure as failure:
             dump = _dump(step, x0, x_tilde, obstacle0, obstacle1, mass)
@@ -345,14 +343,12 @@ def _zone_vertices_touched(impacts: Impacts, zones, vertex_count: int) -> np.nda
 def _solve_zones(
     x0: torch.Tensor, x_tilde: torch.Tensor, iterate: torch.Tensor, zones, impacts: Impacts, geometry: ImpactGeometry,
     obstacle1: torch.Tensor, mass: torch.Tensor, settings: ResponseSettings, stats: ResponseStats,
-    solved: dict[bytes, torch.Tensor], rigid: torch.Tensor, working_impacts: np.ndarray,
+    solved: dict[bytes, torch.Tensor], rigid: torch.Tensor,
 ) -> torch.Tensor:
     """Each zone's QP from the target ``x_tilde`` with all of the zone's impacts so far.
 
     ``iterate`` [V, 3] holds the positions of the last pass (a constant), from which the sparse
-    method picks its first working set of constraints, with the impacts that were in a sparse
-    solve's final working set on an earlier pass (``working_impacts`` [impacts], bool, updated:
-    an impact's index in ``impacts`` stays the same through a step's passes). ``solved`` maps a zone's impact indices to
+    method picks its first working set of constraints. ``solved`` maps a zone's impact indices to
     its solution [n, 3] from an earlier pass: a zone whose impacts did not change has the same QP,
     so it is not solved again. A zone whose constraints are infeasible moves rigidly
     (``_rigid_motion``), or is frozen at ``x0`` when it holds vertices that moved rigidly on an
@@ -377,10 +373,8 @@ def _solve_zones(
         w = (zone_mass * (1.0 / zone_mass).mean()).repeat_interleave(3).to(torch.float64)
         target = x_tilde[index].reshape(-1).to(torch.float64)
         m, n = constraints.shape
-        warm = WarmStart(positions=iterate[index].reshape(-1).detach().cpu().numpy().astype(np.float64),
-                         rows=working_impacts[zone_impacts])
         try:
-            solution, solver = _solve_zone(target, constraints, w, settings, warm=warm)
+            solution, solver = _solve_zone(target, constraints, w, settings, guess=iterate[index].reshape(-1))
         except QPError as error:
             if not error.infeasible:
                 raise _ZoneQPFailure((zone_index, len(zone_vertices), m), error) from error
@@ -394,19 +388,17 @@ def _solve_zones(
         else:
             stats.qp_sizes.append((n, m))
             stats.qp_solvers.append(solver)
-            if warm.working is not None:
-                working_impacts[zone_impacts[warm.working]] = True
             solved[key] = solution.to(x_tilde.dtype).reshape(-1, 3)
         updated = updated.index_copy(0, index, solved[key])
     return updated
 
 
 def _solve_zone(
-    target: torch.Tensor, constraints, w: torch.Tensor, settings: ResponseSettings, *, warm: WarmStart
+    target: torch.Tensor, constraints, w: torch.Tensor, settings: ResponseSettings, *, guess: torch.Tensor
 ) -> tuple[torch.Tensor, str]:
     """One zone's QP, dense where it is small (and the kkt backward's (n + m)² matrix fits),
-    sparse otherwise or where the dense methods fail (its working sets starting from ``warm``,
-    whose ``working`` it sets); returns the solution and ``"dense"`` or ``"sparse"``.
+    sparse otherwise or where the dense methods fail (starting from the constraints the positions
+    ``guess`` [3 n] violate or nearly meet); returns the solution and ``"dense"`` or ``"sparse"``.
     Raises ``QPError`` (infeasible, or the sparse method failed)."""
     constraints = dataclasses.replace(
         constraints, values=constraints.values.to(torch.float64), h=constraints.h.to(torch.float64)
@@ -425,7 +417,7 @@ def _solve_zone(
                 raise
     cap = SPARSE_MAX_ITERATIONS if settings.qp_max_iterations is None else settings.qp_max_iterations
     solution = sparse_zone_qp(
-        target, constraints, w, mode=settings.backward, max_iterations=cap, warm=warm
+        target, constraints, w, mode=settings.backward, max_iterations=cap, guess=guess.to(torch.float64)
     )
     return solution, "sparse"
 

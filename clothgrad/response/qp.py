@@ -92,8 +92,6 @@ class QPSolution:
     active: np.ndarray
     iterations: int
     kkt_residual: float
-    working: np.ndarray | None = None
-    """Sparse solves: the rows [m] (bool) of the final working set (all rows without a guess)."""
 
 
 @dataclass(frozen=True)

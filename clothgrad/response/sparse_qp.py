@@ -52,7 +52,6 @@ singular (dependent active constraints), per component by the dense baseline.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
@@ -125,15 +124,14 @@ them as a certificate of infeasibility (cheap: one product with Gᵀ)."""
 
 
 def solve_sparse_zone_qp(
-    x_tilde, w_diag, G, h, *, max_iterations: int = SPARSE_MAX_ITERATIONS, guess=None, guess_rows=None
+    x_tilde, w_diag, G, h, *, max_iterations: int = SPARSE_MAX_ITERATIONS, guess=None
 ) -> QPSolution:
     """Solve the zone QP with a sparse ``G`` by the interior-point method above.
 
     With a ``guess`` of the solution (the previous impact-zone pass's positions of the zone) the
     interior point runs on a working set of constraints, those violated or nearly tight at the
-    guess and the ``guess_rows``, and the constraints its solution violates join until it
-    violates none (see ``_working_set_solve``): the solution of the full problem, found from a
-    fraction of its rows.
+    guess, and the constraints its solution violates join until it violates none (see
+    ``_working_set_solve``): the solution of the full problem, found from a fraction of its rows.
 
     Args:
         x_tilde: Target positions x̃ [n], m.
@@ -142,13 +140,10 @@ def solve_sparse_zone_qp(
         h: Constraint offsets [m], m.
         max_iterations: Cap on interior-point iterations (of each solve on a working set).
         guess: Optional positions [n] near the solution (only the choice of rows depends on it).
-        guess_rows: Optional rows [m] (bool) to start the working set with, besides those the
-            guess violates or nearly meets (with a guess only): e.g. the rows of the previous
-            pass's final working set, which also holds the rows that were needed on the way.
 
     Returns:
-        The solution (``iterations``: interior-point iterations, summed over the working sets;
-        ``working``: the final working set), relative KKT residual ≤ 1e-10.
+        The solution (``iterations``: interior-point iterations, summed over the working sets),
+        relative KKT residual ≤ 1e-10.
 
     Raises:
         ValueError: Wrong shapes, NaN/inf, or non-positive weights.
@@ -160,9 +155,8 @@ def solve_sparse_zone_qp(
     x_tilde, w_diag, G, h = _as_problem(x_tilde, w_diag, G, h)
     m, n = G.shape
     lam = np.zeros(m)
-    none = np.zeros(m, dtype=bool)
     if m == 0:
-        return QPSolution(z=x_tilde.copy(), lam=lam, active=none, iterations=0, kkt_residual=0.0, working=none)
+        return QPSolution(z=x_tilde.copy(), lam=lam, active=lam > 0, iterations=0, kkt_residual=0.0)
     row_nonzeros = np.diff(G.indptr)
     empty = row_nonzeros == 0
     if np.any(empty & (h > 0)):
@@ -172,41 +166,32 @@ def solve_sparse_zone_qp(
             n=n, m=m, iterations=0, residual=np.inf, infeasible=True,
         )
     if np.all(G @ x_tilde + h <= 0):  # x̃ is feasible: the solution, with no active constraint
-        return QPSolution(z=x_tilde.copy(), lam=lam, active=none, iterations=0, kkt_residual=0.0, working=none)
+        return QPSolution(z=x_tilde.copy(), lam=lam, active=lam > 0, iterations=0, kkt_residual=0.0)
     live = np.flatnonzero(~empty)
     if guess is None:
         z, lam_live, iterations, _ = _interior_point(x_tilde, w_diag, G[live], h[live], max_iterations)
         lam[live] = lam_live
-        working = ~empty
     else:
         guess = np.asarray(guess, dtype=np.float64)
-        hint = none if guess_rows is None else np.asarray(guess_rows, dtype=bool)
-        if hint.shape != (m,):
-            raise ValueError(f"guess_rows must be bool [{m}], got shape {hint.shape}")
-        z, lam, iterations, working = _working_set_solve(x_tilde, w_diag, G, h, live, guess, hint, max_iterations)
+        z, lam, iterations = _working_set_solve(x_tilde, w_diag, G, h, live, guess, max_iterations)
     residual = kkt_residual(x_tilde, w_diag, G, h, z, lam).max
     if residual > _ACCEPTED_RESIDUAL:
         raise QPError(
             "interior-point solution not accurate enough", n=n, m=m, iterations=iterations, residual=residual
         )
     active = _active_set(G, h, z, lam, abs(G))
-    return QPSolution(z=z, lam=lam, active=active, iterations=iterations, kkt_residual=residual, working=working)
+    return QPSolution(z=z, lam=lam, active=active, iterations=iterations, kkt_residual=residual)
 
 
-def _working_set_solve(
-    x_tilde, w, G: sp.csr_matrix, h, live: np.ndarray, guess: np.ndarray, hint: np.ndarray, max_iterations: int
-):
-    """The interior point on a growing working set of the rows ``live``; returns (z, λ [m],
-    iterations, the final working set [m] bool).
+def _working_set_solve(x_tilde, w, G: sp.csr_matrix, h, live: np.ndarray, guess: np.ndarray, max_iterations: int):
+    """The interior point on a growing working set of the rows ``live``; returns (z, λ [m], iterations).
 
     A convex QP's solution on a subset of its constraints that satisfies all the others solves the
     whole problem (the others' multipliers are 0; its KKT conditions are those of the whole
     problem). Between impact-zone passes a zone gains a few to a few thousand impacts of tens of
     thousands and keeps most of its active constraints, so the working set starts with the rows
     violated or within ``_WORKING_MARGIN`` of tight at the guess (the previous solution: its
-    active rows are tight there) and the ``hint`` rows (the previous pass's final working set:
-    later passes of a step add a few rows to a zone of 80,000, and about half the rows its
-    solution needed are neither active nor tight at the guess). A solve ends either converged, and the rows its solution violates
+    active rows are tight there). A solve ends either converged, and the rows its solution violates
     (by more than ``_TARGET_RESIDUAL`` of the constraint scale, the interior point's own accuracy)
     join, or early, once nearly converged it clearly violates an outside row
     (``_SCREEN_RESIDUAL``, ``_SCREEN_FACTOR``): then the rows within ``_ANTICIPATE`` of tight
@@ -217,12 +202,12 @@ def _working_set_solve(
     scale = max((abs(G) @ np.abs(x_tilde) + np.abs(h)).max(), np.finfo(np.float64).tiny)
     candidate = np.zeros(m, dtype=bool)
     candidate[live] = True
-    working = candidate & ((G @ guess + h >= -_WORKING_MARGIN * scale) | hint)
+    working = candidate & (G @ guess + h >= -_WORKING_MARGIN * scale)
     if working.sum() > _WORKING_SHARE * live.size:  # e.g. the first pass: its guess x̃ violates nearly all
         z, lam_live, iterations, _ = _interior_point(x_tilde, w, G[live], h[live], max_iterations)
         lam = np.zeros(m)
         lam[live] = lam_live
-        return z, lam, iterations, candidate
+        return z, lam, iterations
     if not working.any():  # x̃ violates some row (see solve_sparse_zone_qp)
         working = candidate & (G @ x_tilde + h > 0)
     iterations = 0
@@ -253,7 +238,7 @@ def _working_set_solve(
             break
         working |= joining
         warm = (z, lam)
-    return z, lam, iterations, working
+    return z, lam, iterations
 
 
 class _NormalMatrix:
@@ -563,37 +548,16 @@ def sparse_kkt_adjoint(sol: QPSolution, x_tilde, w, G: sp.csr_matrix, h, grad_z)
     return QPGradient(x_tilde=w * d_z, G=grad_G, h=-mu, w_diag=-d_z * (z - x_tilde), system_size=n + m)
 
 
-@dataclass
-class WarmStart:
-    """An earlier impact-zone pass's view of a zone, for the working sets of its sparse solve.
-
-    Attributes:
-        positions: The zone's positions after that pass [n], m (``guess`` of
-            ``solve_sparse_zone_qp``).
-        rows: Rows [m] (bool) to start the working set with (``guess_rows``; ``None``: only those
-            the positions violate or nearly meet).
-        working: Set by the solve: its final working set [m] (bool), the next pass's ``rows``.
-    """
-
-    positions: np.ndarray
-    rows: np.ndarray | None = None
-    working: np.ndarray | None = None
-
-
 class SparseZoneQP(torch.autograd.Function):
     """The zone QP with a sparse ``G`` as a differentiable map ``(x̃, G's nonzeros, h, w) ↦ z*``
     (float64; solved on the CPU). ``sparse_zone_qp`` is the call with keywords."""
 
     @staticmethod
-    def forward(ctx, x_tilde, values, h, w_diag, structure, mode, max_iterations, warm):  # type: ignore[override]
+    def forward(ctx, x_tilde, values, h, w_diag, structure, mode, max_iterations, guess):  # type: ignore[override]
         indptr, indices, shape = structure
         G = sp.csr_matrix((values.detach().cpu().numpy(), indices, indptr), shape=shape)
         problem = (x_tilde.detach().cpu().numpy(), w_diag.detach().cpu().numpy(), G, h.detach().cpu().numpy())
-        if warm is None:
-            sol = solve_sparse_zone_qp(*problem, max_iterations=max_iterations)
-        else:
-            sol = solve_sparse_zone_qp(*problem, max_iterations=max_iterations, guess=warm.positions, guess_rows=warm.rows)
-            warm.working = sol.working
+        sol = solve_sparse_zone_qp(*problem, max_iterations=max_iterations, guess=guess)
         save_zone_solution(ctx, sol, problem, mode)
         return torch.as_tensor(sol.z, dtype=x_tilde.dtype, device=x_tilde.device)
 
@@ -622,7 +586,7 @@ def sparse_zone_qp(
     *,
     mode: BackwardMode = "qr",
     max_iterations: int = SPARSE_MAX_ITERATIONS,
-    warm: WarmStart | None = None,
+    guess: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Solve a zone QP given by its constraints' nonzeros, differentiably (``SparseZoneQP``).
 
@@ -632,9 +596,8 @@ def sparse_zone_qp(
         w_diag: Positive weights w [n], float64 (differentiated).
         mode: Backward method: ``"qr"`` (the paper's, per component) or ``"kkt"`` (eq. 13, sparse).
         max_iterations: Cap on interior-point iterations.
-        warm: Optional start of the working sets, e.g. from the previous impact-zone pass (a
-            constant: the solution does not depend on it; see ``solve_sparse_zone_qp``); its
-            ``working`` is set to the final working set.
+        guess: Optional positions [n] near the solution, e.g. the previous impact-zone pass's
+            (a constant: the solution does not depend on it; see ``solve_sparse_zone_qp``).
 
     Returns:
         The optimal positions z* [n], float64, on the device of ``x_tilde``.
@@ -648,6 +611,7 @@ def sparse_zone_qp(
     rows = constraints.rows.cpu().numpy()
     indptr = np.searchsorted(rows, np.arange(m + 1)).astype(np.int64)
     structure = (indptr, constraints.columns.cpu().numpy(), (m, n))
+    start = None if guess is None else guess.detach().cpu().numpy().astype(np.float64)
     return SparseZoneQP.apply(
-        x_tilde, constraints.values, constraints.h, w_diag, structure, mode, max_iterations, warm
+        x_tilde, constraints.values, constraints.h, w_diag, structure, mode, max_iterations, start
     )

@@ -10,7 +10,7 @@ import torch
 from clothgrad.response import QPError, kkt_residual, qp_backward_kkt, qp_backward_qr, solve_zone_qp
 from clothgrad.response.constraints import ZoneConstraints
 from clothgrad.response import sparse_qp
-from clothgrad.response.sparse_qp import WarmStart, solve_sparse_zone_qp, sparse_zone_qp
+from clothgrad.response.sparse_qp import solve_sparse_zone_qp, sparse_zone_qp
 
 from test_qp import known_problem, relative_error
 
@@ -93,26 +93,6 @@ def test_large_zone_with_a_guess_gives_the_same_solution_and_gradients(large_zon
         assert relative_error(getattr(qr, name), getattr(kkt, name)) < 1e-9, name
 
 
-def test_the_last_working_set_as_guess_rows_starts_the_next_solve_with_it(large_zone, monkeypatch):
-    """The final working set a solve reports (``working``) holds every active row; handed back
-    as ``guess_rows`` with the same guess, the next solve starts with all of it (its first
-    working set is that large), needs no more rounds, and returns the same solution and active
-    set. Rows of the wrong shape are refused."""
-    p = large_zone
-    G = sp.csr_matrix(p.G)
-    guess = p.z + 0.3 * np.random.default_rng(5).normal(size=p.z.shape)
-    first = solve_sparse_zone_qp(p.x_tilde, p.w_diag, G, p.h, guess=guess)
-    assert first.working.shape == (G.shape[0],) and not np.any(first.active & ~first.working)
-    assert first.working.sum() < G.shape[0]
-    rounds = _working_set_rounds(monkeypatch)
-    again = solve_sparse_zone_qp(p.x_tilde, p.w_diag, G, p.h, guess=guess, guess_rows=first.working)
-    assert rounds[0] >= first.working.sum() and len(rounds) == 1
-    assert relative_error(again.z, first.z) < 1e-10
-    np.testing.assert_array_equal(again.active, first.active)
-    with pytest.raises(ValueError, match="guess_rows"):
-        solve_sparse_zone_qp(p.x_tilde, p.w_diag, G, p.h, guess=guess, guess_rows=first.working[:-1])
-
-
 @pytest.mark.parametrize("where", ["far", "unconstrained"])
 def test_a_guess_far_from_the_solution_still_gives_the_solution(large_zone, where):
     """A guess far from the solution (all rows violated or none tight) still ends at the known
@@ -176,11 +156,11 @@ def test_sparse_zone_qp_gradcheck(mode, guess):
     constraints = zone_constraints_of(p.G, p.h)
     x = torch.tensor(p.x_tilde, requires_grad=True)
     w = torch.tensor(p.w_diag, requires_grad=True)
-    start = WarmStart(positions=p.z.copy()) if guess else None
+    start = torch.tensor(p.z) if guess else None
 
     def solve(x, values, h, w):
         c = ZoneConstraints(constraints.rows, constraints.columns, values, h, constraints.shape)
-        return sparse_zone_qp(x, c, w, mode=mode, warm=start)
+        return sparse_zone_qp(x, c, w, mode=mode, guess=start)
 
     assert torch.autograd.gradcheck(solve, (x, constraints.values, constraints.h, w), eps=1e-6, atol=1e-7, rtol=1e-5)
 
