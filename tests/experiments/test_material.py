@@ -238,10 +238,12 @@ def test_lbfgs_restarts_from_the_last_iterate_after_a_blow_up():
     iteration, the run goes on from the last iterate and still lowers the loss; a blow-up of
     the very first evaluation is raised."""
     settings = EstimationSettings(frames_input=1, max_iterations=8)
-    run = estimate_lbfgs(_QuadraticLoss(blow_up_at=4), settings, gradient="autograd")
+    reported = []
+    run = estimate_lbfgs(_QuadraticLoss(blow_up_at=4), settings, reported.append, gradient="autograd")
     failed = [entry for entry in run.history if entry["loss"] is None]
     assert len(failed) == 1 and "runaway velocity" in failed[0]["failure"]
     assert len(run.history) == 8 and run.history[-1]["loss"] is not None
+    assert reported == run.history  # the failed iteration is reported at once, like SGD's
     assert float(_QuadraticLoss()(run.theta, 1)) < 0.5 * run.history[0]["loss"]
     with pytest.raises(cg.SimulationError):
         estimate_lbfgs(_QuadraticLoss(blow_up_at=1), settings, gradient="autograd")

@@ -294,8 +294,12 @@ def estimate_lbfgs(
             with torch.no_grad():
                 theta.copy_(start)
             _record(run, loss, start, horizon, None, clock, failure=str(error))
+            if progress is not None:
+                progress(run.history[-1])
             if again:
                 run.stop_reason = f"two blow-ups in a row: {error}"
+                break
+            if schedule.update(math.inf, run, loss):  # counted like SGD's rejected blow-ups
                 break
             optimizer = None  # back to the last iterate with a fresh memory: a short gradient step next
             continue
