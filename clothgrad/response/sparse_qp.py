@@ -335,6 +335,7 @@ def _interior_point(
     delta_z = _REGULARIZATION * float(w.max())
     delta_lam = _REGULARIZATION / float(w.max())
     normal = _NormalMatrix(G, w + delta_z)
+    tiny = np.finfo(np.float64).tiny
     residuals = []
     previous_lam = lam
     for iteration in range(max_iterations + 1):
@@ -363,11 +364,11 @@ def _interior_point(
         # an inexact Newton step is enough far from the solution
         accuracy = max(_REFINED, 1e-3 * residuals[-1])
 
-        def newton(complementarity: np.ndarray, accuracy: float):
+        def newton(complementarity: np.ndarray, tolerance: float):
             # W dz + Gᵀ dλ = −r_d,  G dz − (S/Λ) dλ = −r_p + r_c/λ,  ds = −r_p − G dz
+            # (refined to ``tolerance`` of the right-hand side, or to its rounding floor)
             b1, b2 = -dual, -primal + complementarity / lam
-            tiny = np.finfo(np.float64).tiny
-            size1, size2 = max(accuracy * np.abs(b1).max(), tiny), max(accuracy * np.abs(b2).max(), tiny)
+            size1, size2 = max(tolerance * np.abs(b1).max(), tiny), max(tolerance * np.abs(b2).max(), tiny)
             dz, dl = np.zeros(n), np.zeros(m)
             e1, e2 = b1, b2
             error = np.inf
