@@ -19,6 +19,7 @@ from clothgrad.errors import SimulationError
 from clothgrad.forces.repulsion import ContactPairs
 from clothgrad.response.impact_zones import CollisionFallbackWarning, ResponseSettings, resolve_impacts
 from clothgrad.model import Model
+from clothgrad.materials.lookup import stretching_grid
 from clothgrad.scene.spec import Scene
 from clothgrad.solver.implicit_euler import StepInputs, implicit_euler_step
 from clothgrad.solver.linear import LinearSolver
@@ -313,9 +314,11 @@ class Simulator:
     def _step(
         self, state: State, params: Params, forces: torch.Tensor | None, handle_targets: torch.Tensor | None,
         obstacle_vertices: torch.Tensor | None = None, *, recomputed: bool = False,
+        stretching_grid: torch.Tensor | None = None,
     ) -> State:
         # a step that checkpointing recomputes in backward must repeat its forward exactly: its
-        # contact pattern is then its own (static + its blocks), not the one kept between steps
+        # contact pattern is then its own (static + its blocks), not the one kept between steps;
+        # stretching_grid: the tabulated lookup of params.stretching, when a rollout has it
         n = state.step
         if forces is not None:
             check_tensor("forces", forces, (self.num_vertices, 3), dtype=self.dtype, device=self.device)
@@ -346,6 +349,7 @@ class Simulator:
             geometry_x=geometry_x,
             linear_solver=self._linear_solver,
             contact_pattern=None if recomputed else self._contact_pattern,
+            stretching_grid=stretching_grid,
         )
         clock = time.perf_counter()
         try:
@@ -405,6 +409,9 @@ class Simulator:
         m = self.model
         positions = torch.cat([x, obstacle_start])
         vertices, edge_edge, pair = self._detector.close_pairs(positions.detach(), self.scene.magic.repulsion_thickness)
+        if pair.shape[0] == 0:  # nothing close: no selection, no areas to look up
+            self._last_close_pairs = 0
+            return ContactPairs(vertices=vertices, edge_edge=edge_edge, stiffness=positions.new_zeros(0))
         weights = normal = None
         primitive_area = m.primitive_vertex_area, m.primitive_face_area, m.primitive_edge_area
         if self.scene.proximity_selection == "closest_per_side":
@@ -646,6 +653,8 @@ class _Segment:
         slices = iter(tensors[count:])
         forces, targets, obstacles = (next(slices) if isinstance(s, torch.Tensor) else s for s in self.schedules)
         state = State(x=x, v=v, step=self.start, geometry_x=geometry_x)
+        # the tabulated stretching lookup depends on the parameters only: once per segment
+        grid = stretching_grid(params.stretching) if self.sim.scene.stretching_lookup == "tabulated" else None
         xs = []
         for k in range(self.offset, self.offset + self.count):
             local = k - self.offset
@@ -662,7 +671,7 @@ class _Segment:
                 self.sim._check_obstacles(o, 1)
             else:
                 o = None if obstacles is None else obstacles[local : local + 2]
-            state = self.sim._step(state, params, f, t, o, recomputed=self.recomputed)
+            state = self.sim._step(state, params, f, t, o, recomputed=self.recomputed, stretching_grid=grid)
             xs.append(state.x)
         return torch.stack(xs), state.v, state.geometry_x
 

@@ -248,13 +248,23 @@ def swept_boxes(x0: torch.Tensor, x1: torch.Tensor, elements: torch.Tensor, thic
     return corners.amin(dim=1) - thickness, corners.amax(dim=1) + thickness
 
 
-def end_boxes(x0: torch.Tensor, x1: torch.Tensor, elements: torch.Tensor) -> EndBoxes:
-    """Each element's float64 boxes at the ends of the ``_TIME_SLABS`` sub-intervals of the
-    motion ``x0 → x1`` and its largest absolute coordinate (``EndBoxes``).
+def element_boxes(
+    x0: torch.Tensor, x1: torch.Tensor, x1_boxes: torch.Tensor, elements: torch.Tensor, margin: float,
+    tree_lower: torch.Tensor | None = None, tree_upper: torch.Tensor | None = None,
+) -> tuple[EndBoxes, torch.Tensor, torch.Tensor]:
+    """Both boxes of every element, in one kernel launch: its ``EndBoxes`` of the motion
+    ``x0 → x1`` and its float32 tree box, swept from ``x0`` to ``x1_boxes`` and inflated by
+    ``margin`` (``swept_boxes`` rounded to float32).
 
     Args:
-        x0, x1: Start and end positions [m], float64 [N, 3] (contiguous).
-        elements: Vertex indices, int [M, k] (k = 1 for vertices).
+        x0, x1, x1_boxes: Positions [m], float64 [N, 3] (contiguous).
+        elements: Vertex indices, int32 [M, k] (contiguous; k = 1 for vertices).
+        margin: Inflation of the tree boxes [m].
+        tree_lower, tree_upper: float32 [M, 3] buffers to write the tree boxes into (a tree
+            refitted from them); ``None``: new ones.
+
+    Returns:
+        ``(end_boxes, tree_lower, tree_upper)``.
     """
     count, device = elements.shape[0], x0.device
     boxes = EndBoxes()
@@ -264,24 +274,33 @@ def end_boxes(x0: torch.Tensor, x1: torch.Tensor, elements: torch.Tensor) -> End
     boxes.lower = wp.from_torch(lower, dtype=wp.vec3d)
     boxes.upper = wp.from_torch(upper, dtype=wp.vec3d)
     boxes.scale = wp.from_torch(scale)
+    if tree_lower is None:
+        tree_lower = torch.empty(count, 3, dtype=torch.float32, device=device)
+        tree_upper = torch.empty_like(tree_lower)
     if count:
         wp.launch(
-            _end_box_kernel(), dim=count,
+            _element_box_kernel(), dim=count,
             inputs=[
                 wp.from_torch(x0, dtype=wp.vec3d), wp.from_torch(x1, dtype=wp.vec3d),
-                wp.from_torch(elements.to(torch.int32).contiguous()),
+                wp.from_torch(x1_boxes, dtype=wp.vec3d), wp.from_torch(elements), wp.float64(margin),
             ],
-            outputs=[boxes], device=wp.device_from_torch(device),
+            outputs=[boxes, wp.from_torch(tree_lower, dtype=wp.vec3), wp.from_torch(tree_upper, dtype=wp.vec3)],
+            device=wp.device_from_torch(device),
         )
-    return boxes
+    return boxes, tree_lower, tree_upper
 
 
 @lru_cache(maxsize=None)
-def _end_box_kernel():
+def _element_box_kernel():
+    @wp.func
+    def rounded(v: wp.vec3d):
+        return wp.vec3(wp.float32(v[0]), wp.float32(v[1]), wp.float32(v[2]))
+
     @wp.kernel(module="unique", enable_backward=False)
-    def end_box(
-        x0: wp.array(dtype=wp.vec3d), x1: wp.array(dtype=wp.vec3d), elements: wp.array2d(dtype=wp.int32),
-        boxes: EndBoxes,
+    def element_box(
+        x0: wp.array(dtype=wp.vec3d), x1: wp.array(dtype=wp.vec3d), x1_boxes: wp.array(dtype=wp.vec3d),
+        elements: wp.array2d(dtype=wp.int32), margin: wp.float64,
+        boxes: EndBoxes, tree_lower: wp.array(dtype=wp.vec3), tree_upper: wp.array(dtype=wp.vec3),
     ):
         element = wp.tid()
         scale = wp.float64(0.0)
@@ -302,12 +321,26 @@ def _end_box_kernel():
                 scale = wp.max(scale, wp.max(wp.max(wp.abs(low[0]), wp.abs(low[1])), wp.abs(low[2])))
                 scale = wp.max(scale, wp.max(wp.max(wp.abs(high[0]), wp.abs(high[1])), wp.abs(high[2])))
         boxes.scale[element] = scale
+        first = elements[element, 0]
+        low = wp.min(x0[first], x1_boxes[first])
+        high = wp.max(x0[first], x1_boxes[first])
+        for k in range(1, elements.shape[1]):
+            vertex = elements[element, k]
+            low = wp.min(low, wp.min(x0[vertex], x1_boxes[vertex]))
+            high = wp.max(high, wp.max(x0[vertex], x1_boxes[vertex]))
+        inflate = wp.vec3d(margin, margin, margin)
+        tree_lower[element] = rounded(low - inflate)
+        tree_upper[element] = rounded(high + inflate)
 
-    return end_box
+    return element_box
 
 
 class _BoxTree:
-    """A float32 BVH over boxes that keeps its buffers, so later calls refit instead of rebuild."""
+    """A float32 BVH over boxes that keeps its buffers, so later calls refit instead of rebuild.
+
+    Args:
+        lower, upper: The boxes [m], [M, 3] (kept as float32 buffers; ``refit`` rereads them).
+    """
 
     def __init__(self, lower: torch.Tensor, upper: torch.Tensor):
         self.lower = lower.to(torch.float32).contiguous()
@@ -316,11 +349,9 @@ class _BoxTree:
         self.upper_array = wp.from_torch(self.upper, dtype=wp.vec3)
         self.bvh = wp.Bvh(self.lower_array, self.upper_array)
 
-    def refit(self, lower: torch.Tensor, upper: torch.Tensor) -> None:
-        self.lower.copy_(lower)
-        self.upper.copy_(upper)
+    def refit(self) -> None:
+        """Refit the tree to the current contents of its buffers."""
         self.bvh.refit()
-
 
 
 class BroadPhase:
@@ -334,8 +365,12 @@ class BroadPhase:
         self.primitives = primitives
         self._trees: dict[str, _BoxTree] = {}
         self._last_found: dict[tuple[str, bool, float], int] = {}
-        self._faces = wp.from_torch(primitives.faces.contiguous(), dtype=wp.int32)
-        self._edges = wp.from_torch(primitives.edges.contiguous(), dtype=wp.int32)
+        self._element_indices = {
+            "faces": primitives.faces.to(torch.int32).contiguous(),
+            "edges": primitives.edges.to(torch.int32).contiguous(),
+        }
+        self._faces = wp.from_torch(self._element_indices["faces"], dtype=wp.int32)
+        self._edges = wp.from_torch(self._element_indices["edges"], dtype=wp.int32)
 
     def candidate_pairs(self, x0: torch.Tensor, x1: torch.Tensor, thickness: float) -> tuple[torch.Tensor, torch.Tensor]:
         """Candidate pairs whose swept, inflated boxes overlap.
@@ -414,12 +449,12 @@ class BroadPhase:
         device = x0.device
         extent = float(torch.cat([x0, x1_boxes]).abs().max()) if x0.numel() else 1.0
         margin = _ROUNDING_MARGIN * max(extent, 1.0) + thickness
-        vertex_index = torch.arange(x0.shape[0], dtype=torch.int32, device=device)[:, None]
-        faces = self._fit("faces", swept_boxes(x0, x1_boxes, p.faces, margin))
-        edges = self._fit("edges", swept_boxes(x0, x1_boxes, p.edges, margin))
-        vertices = self._fit("vertices", swept_boxes(x0, x1_boxes, vertex_index, margin))
+        if "vertices" not in self._element_indices:
+            self._element_indices["vertices"] = torch.arange(x0.shape[0], dtype=torch.int32, device=device)[:, None]
+        faces, face_boxes = self._fit("faces", x0, x1, x1_boxes, margin)
+        edges, edge_boxes = self._fit("edges", x0, x1, x1_boxes, margin)
+        vertices, vertex_boxes = self._fit("vertices", x0, x1, x1_boxes, margin)
         x_args = [wp.from_torch(x0, dtype=wp.vec3d), wp.from_torch(x1, dtype=wp.vec3d)]
-        face_boxes, edge_boxes, vertex_boxes = (end_boxes(x0, x1, e) for e in (p.faces, p.edges, vertex_index))
         vf_filter = [*x_args, vertex_boxes, face_boxes, float(thickness), int(prefilter)]
         ee_filter = [*x_args, edge_boxes, float(thickness), int(prefilter)]
         edge_count = p.edges.shape[0]
@@ -463,13 +498,20 @@ class BroadPhase:
         self._last_found[key] = pairs.shape[0]
         return pairs
 
-    def _fit(self, name: str, box: tuple[torch.Tensor, torch.Tensor]) -> _BoxTree:
+    def _fit(
+        self, name: str, x0: torch.Tensor, x1: torch.Tensor, x1_boxes: torch.Tensor, margin: float,
+    ) -> tuple[_BoxTree, EndBoxes]:
+        """The tree of the ``name`` elements ("faces", "edges", "vertices") over their boxes
+        swept ``x0 → x1_boxes`` (built on the first call, refitted after), and their end boxes
+        of the motion ``x0 → x1``."""
         tree = self._trees.get(name)
+        buffers = (None, None) if tree is None else (tree.lower, tree.upper)
+        boxes, lower, upper = element_boxes(x0, x1, x1_boxes, self._element_indices[name], margin, *buffers)
         if tree is None:
-            tree = self._trees[name] = _BoxTree(*box)
+            tree = self._trees[name] = _BoxTree(lower, upper)
         else:
-            tree.refit(*box)
-        return tree
+            tree.refit()
+        return tree, boxes
 
 
 def _indices(mask: torch.Tensor) -> torch.Tensor:

@@ -82,12 +82,13 @@ class ElementKernel:
 
 
 def _to_warp(tensor: torch.Tensor, arg: Arg) -> Any:
-    return wp.from_torch(tensor.detach().contiguous(), dtype=arg.warp_dtype)
+    # a bare array descriptor (it keeps the tensor alive): a third of the cost of a wp.array
+    return wp.from_torch(tensor.detach().contiguous(), dtype=arg.warp_dtype, return_ctype=True)
 
 
-# Wrapping a tensor as a Warp array costs ~50 µs, as much as a small kernel. Inputs that do not
-# require grad (the model's rest data, index arrays) are wrapped once and reused while the
-# tensor lives and is not modified in place (its version counter is unchanged).
+# Wrapping a tensor costs a few µs, and there are a dozen per launch. Inputs that do not require
+# grad (the model's rest data, index arrays) are wrapped once and reused while the tensor lives
+# and is not modified in place (its version counter is unchanged).
 _INPUT_ARRAYS: dict[int, tuple[Any, int, Any, Any]] = {}
 
 

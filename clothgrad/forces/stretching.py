@@ -172,6 +172,7 @@ def stretching_forces(
     table: torch.Tensor,
     *,
     tabulated: bool = False,
+    grid: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-face stretching forces and matrix blocks, differentiable in ``x`` and ``table``.
 
@@ -183,6 +184,8 @@ def stretching_forces(
         area: Material-space face areas [m²], [F].
         table: Stretching table [N/m], [6, 4].
         tabulated: Use DiffSim's 30³ tabulated lookup instead of direct evaluation.
+        grid: With ``tabulated``, ``stretching_grid(table)`` when the caller has it already (a
+            rollout tabulates once for all its steps); ``None``: tabulated here.
 
     Returns:
         ``(force [F, 3, 3], jacobian [F, 3, 3, 3, 3])``: force [N] on each face's vertex ``a``,
@@ -191,7 +194,7 @@ def stretching_forces(
     direct, tab = _kernels(x.dtype)
     face_count = faces.shape[0]
     if tabulated:
-        spec, lookup = tab, stretching_grid(table).reshape(-1, 4)
+        spec, lookup = tab, (stretching_grid(table) if grid is None else grid).reshape(-1, 4)
     else:
         spec, lookup = direct, table
     force, jac = element_kernel_apply(

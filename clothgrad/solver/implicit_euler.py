@@ -49,6 +49,9 @@ class StepInputs:
             steps; its ``reports`` describe the step's factorizations).
         contact_pattern: The block pattern grown by contacts, kept between steps (``None``: one
             of the step's own, static pattern plus its contact blocks).
+        stretching_grid: The tabulated stretching lookup of ``params.stretching``
+            (``stretching_grid``, [30, 30, 30, 4] N/m) when the scene tabulates and the caller
+            has it already; ``None``: tabulated in the step.
     """
 
     dt: float
@@ -62,6 +65,7 @@ class StepInputs:
     geometry_x: torch.Tensor | None = None
     linear_solver: LinearSolver = field(default_factory=LinearSolver)
     contact_pattern: GrowingPattern | None = None
+    stretching_grid: torch.Tensor | None = None
 
 
 def implicit_euler_step(
@@ -79,7 +83,7 @@ def implicit_euler_step(
 
     stretch_f, stretch_j = stretching_forces(
         x, model.face_indices_i32, model.face_weight_u, model.face_weight_v, model.face_area,
-        params.stretching, tabulated=scene.stretching_lookup == "tabulated",
+        params.stretching, tabulated=scene.stretching_lookup == "tabulated", grid=inputs.stretching_grid,
     )
     bend_f, bend_j = bending_forces(
         x, model.hinge_indices, model.hinge_rest_length, model.hinge_rest_area, model.hinge_rest_angle,

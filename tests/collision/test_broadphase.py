@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from clothgrad.collision.broadphase import _TIME_SLABS, BroadPhase, PrimitiveSet, end_boxes, swept_boxes
+from clothgrad.collision.broadphase import _TIME_SLABS, BroadPhase, PrimitiveSet, element_boxes, swept_boxes
 from clothgrad.collision.ccd import ccd_edge_edge_detailed, ccd_may_hit, ccd_vertex_face_detailed
 from clothgrad.collision.detect import ImpactDetector
 from clothgrad.collision.proximity import edge_edge as edge_edge_distance
@@ -157,12 +157,16 @@ def test_impact_candidates_contain_every_ccd_hit(seed):
     assert {tuple(p) for p in edge_edge.tolist()} <= admissible_ee
 
 
-def test_end_boxes_are_the_boxes_of_the_interpolated_positions():
-    """end_boxes holds each face's box at the slab ends (exactly the positions at t = 0 and 1)
-    and its largest absolute coordinate over both ends."""
+def test_element_boxes_are_the_boxes_of_the_interpolated_positions():
+    """element_boxes gives each face's box at the slab ends (exactly the positions at t = 0 and
+    1) and its largest absolute coordinate over both ends, and its tree box: the swept box to
+    the other end positions, inflated, rounded to float32."""
     primitives, x0, x1 = scene(6)
     faces = primitives.faces.long()
-    boxes = end_boxes(x0, x1, faces)
+    x1_boxes = x1 - 0.01
+    boxes, tree_lower, tree_upper = element_boxes(x0, x1, x1_boxes, primitives.faces.to(torch.int32).contiguous(), 1e-3)
+    swept_lower, swept_upper = swept_boxes(x0, x1_boxes, faces, 1e-3)
+    assert torch.equal(tree_lower, swept_lower.to(torch.float32)) and torch.equal(tree_upper, swept_upper.to(torch.float32))
     lower, upper, scale = (torch.as_tensor(a.numpy()) for a in (boxes.lower, boxes.upper, boxes.scale))
     for slab_end in range(_TIME_SLABS + 1):
         t = slab_end / _TIME_SLABS
