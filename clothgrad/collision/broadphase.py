@@ -37,6 +37,7 @@ import torch
 import warp as wp
 
 import clothgrad.forces._warp  # noqa: F401  (initializes Warp once, quietly)
+from clothgrad._warp_runtime import run_in_chunks
 from clothgrad.collision._ccd_kernels import EDGE_EDGE, PREFILTER_RTOL, VERTEX_FACE, ccd_kernels
 
 _ROUNDING_MARGIN = 1e-6
@@ -534,15 +535,36 @@ def _run_query(
     """Launch a pair kernel (one thread per query), growing its output until the pairs fit.
 
     The kernel's inputs are ``bvh, [queries,] query_lower, query_upper, elements, *extra, limit,
-    capacity`` (``queries`` int32 [K] element indices, or ``None`` for one query per box).
+    capacity`` (``queries`` int32 [K] element indices, or ``None`` for one query per box). Given
+    ``queries``, the launch is split over threads (``run_in_chunks``), with the same result.
 
     Returns:
         The pairs found, int64 [P, 2].
     """
     if queries is not None and queries.shape[0] == 0:
         return torch.zeros(0, 2, dtype=torch.int64, device=device)
-    index = [] if queries is None else [wp.from_torch(queries.contiguous())]
-    dim = query_lower.shape[0] if queries is None else queries.shape[0]
+    if queries is None:
+        return _run_query_chunk(kernel, bvh, [], query_lower.shape[0], query_lower, query_upper, elements, extra, limit,
+                                count_hint, device)
+    queries = queries.contiguous()
+    total = queries.shape[0]
+
+    def chunk(start: int, stop: int) -> torch.Tensor:
+        # each chunk has outputs of its own; in chunk order they are the pairs of one launch
+        index = [wp.from_torch(queries[start:stop], return_ctype=True)]
+        hint = count_hint * (stop - start) // total
+        return _run_query_chunk(kernel, bvh, index, stop - start, query_lower, query_upper, elements, extra, limit,
+                                hint, device)
+
+    return torch.cat(run_in_chunks(total, chunk, kernel=kernel, device=device))
+
+
+def _run_query_chunk(
+    kernel, bvh: wp.Bvh, index: list, dim: int, query_lower: wp.array, query_upper: wp.array, elements: wp.array,
+    extra: list, limit: int, count_hint: int, device: torch.device,
+) -> torch.Tensor:
+    """One launch of ``_run_query`` on ``dim`` queries (``index``: their indices, or empty for
+    one per box), growing its output until the pairs fit; int64 [P, 2]."""
     capacity = max(64, count_hint)
     while True:
         count = torch.zeros(1, dtype=torch.int32, device=device)

@@ -39,6 +39,7 @@ import warp as wp
 
 import clothgrad.forces._warp as _warp  # initializes Warp once, quietly
 from clothgrad.collision._ccd_kernels import EDGE_EDGE, VERTEX_FACE, ccd_kernels
+from clothgrad._warp_runtime import run_in_chunks
 
 QueryKind = Literal["vf", "ee"]
 _KINDS = {"vf": VERTEX_FACE, "ee": EDGE_EDGE}
@@ -114,23 +115,29 @@ def _detect(x0: torch.Tensor, x1: torch.Tensor, kind: QueryKind, thickness: floa
     normal = torch.empty(count, 3, dtype=torch.float64, device=device)
     if count > 0:
         kernel = ccd_kernels(torch.float64).ccd
-        wp.launch(
-            kernel,
-            dim=count,
-            inputs=[
-                wp.from_torch(x0.detach().contiguous(), dtype=types.vec3),
-                wp.from_torch(x1.detach().contiguous(), dtype=types.vec3),
-                code,
-                delta,
-            ],
-            outputs=[
-                wp.from_torch(hit),
-                wp.from_torch(t),
-                wp.from_torch(weights, dtype=types.vec4),
-                wp.from_torch(normal, dtype=types.vec3),
-            ],
-            device=wp.device_from_torch(device),
-        )
+        x0, x1 = x0.detach().contiguous(), x1.detach().contiguous()
+
+        def chunk(start: int, stop: int) -> None:
+            wp.launch(
+                kernel,
+                dim=stop - start,
+                inputs=[
+                    wp.from_torch(x0[start:stop], dtype=types.vec3, return_ctype=True),
+                    wp.from_torch(x1[start:stop], dtype=types.vec3, return_ctype=True),
+                    code,
+                    delta,
+                ],
+                outputs=[
+                    wp.from_torch(hit[start:stop], return_ctype=True),
+                    wp.from_torch(t[start:stop], return_ctype=True),
+                    wp.from_torch(weights[start:stop], dtype=types.vec4, return_ctype=True),
+                    wp.from_torch(normal[start:stop], dtype=types.vec3, return_ctype=True),
+                ],
+                device=wp.device_from_torch(device),
+            )
+
+        # every query writes its own row: the rows split over threads
+        run_in_chunks(count, chunk, kernel=kernel, device=device)
     hit = hit.bool()
     miss = ~hit
     t[miss] = math.nan

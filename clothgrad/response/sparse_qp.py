@@ -265,10 +265,11 @@ class _NormalMatrix:
         # the place of each entry of the pattern in CHOLMOD's order
         place = np.empty(unique.size, dtype=np.int64)
         place[self._pattern.order] = np.arange(unique.size)
-        pair_row = np.broadcast_to(np.arange(m)[:, None], pair_valid.shape)[pair_valid]
-        # the matrix values in CHOLMOD's order are ``products @ D`` plus the diagonal
-        self._products = sp.csr_matrix(
-            (G.data[pair_first] * G.data[pair_second], (place[target[: pair_first.size]], pair_row)),
+        # the matrix values in CHOLMOD's order are ``products @ D`` plus the diagonal; column j of
+        # ``products`` holds the pairs of row j, which come row by row: it is built as it is
+        pairs_per_row = np.concatenate([[0], np.cumsum(pair_valid.sum(1))])
+        self._products = sp.csc_matrix(
+            (G.data[pair_first] * G.data[pair_second], place[target[: pair_first.size]], pairs_per_row),
             shape=(unique.size, m),
         )
         self._diagonal_place = place[target[pair_first.size :]]
@@ -370,18 +371,23 @@ def _interior_point(
             b1, b2 = -dual, -primal + complementarity / lam
             size1, size2 = max(tolerance * np.abs(b1).max(), tiny), max(tolerance * np.abs(b2).max(), tiny)
             dz, dl = np.zeros(n), np.zeros(m)
+            G_dz, Gt_dl = np.zeros(m), np.zeros(n)  # G dz and Gᵀ dλ, summed with the corrections
             e1, e2 = b1, b2
             error = np.inf
             for _ in range(_REFINEMENTS):
                 cz = normal.solve(e1 + Gt @ (weights * e2))
+                G_cz = G @ cz
+                cl = weights * (G_cz - e2)
                 dz += cz
-                dl += weights * (G @ cz - e2)
-                e1 = b1 - w * dz - Gt @ dl
-                e2 = b2 - G @ dz + slack_ratio * dl
+                dl += cl
+                G_dz += G_cz
+                Gt_dl += Gt @ cl
+                e1 = b1 - w * dz - Gt_dl
+                e2 = b2 - G_dz + slack_ratio * dl
                 previous, error = error, max(np.abs(e1).max() / size1, np.abs(e2).max() / size2)
                 if error <= 1.0 or error > _STAGNATION * previous:
                     break
-            return dz, dl, -primal - G @ dz
+            return dz, dl, -primal - G_dz
 
         dz, dl, ds = newton(lam * s, max(accuracy, _PREDICTOR_ACCURACY))
         step = min(_step_to_boundary(s, ds), _step_to_boundary(lam, dl))
