@@ -360,7 +360,7 @@ def _add_experiment_material(experiments: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--fabrics", nargs="+", choices=FABRICS, default=None,
                         help="true fabrics (default: all 10; --quick: gray-interlock)")
-    parser.add_argument("--methods", nargs="+", choices=("ours", "lbfgs_fd", "baseline", "ours_lbfgs", "ours_adam"),
+    parser.add_argument("--methods", nargs="+", choices=("baseline", "lbfgs_fd", "ours", "ours_lbfgs", "ours_adam"),
                         default=["ours", "lbfgs_fd", "baseline"],
                         help="the paper's three (default), and ours_lbfgs / ours_adam: L-BFGS / Adam on the "
                         "simulator's gradients")

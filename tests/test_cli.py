@@ -168,3 +168,16 @@ def test_lazy_package_still_offers_every_public_name():
         "try:\n    cg.no_such_name\nexcept AttributeError as error:\n    print(error)"
     )
     assert probe.stdout.splitlines() == ["ccd_vertex_face ClothSimulator", "module 'clothgrad' has no attribute 'no_such_name'"]
+
+
+def test_material_method_choices_are_the_experiments_methods():
+    """The command line lists the material methods itself (it loads without torch): the same
+    names, in the same order, as ``clothgrad.experiments.material.METHODS``."""
+    from clothgrad.cli import _build_parser
+    from clothgrad.experiments.material import METHODS
+
+    parser = _build_parser()
+    experiment = next(a for a in parser._subparsers._group_actions[0].choices["experiment"]._subparsers._group_actions)
+    material = experiment.choices["material"]
+    methods = next(a for a in material._actions if a.dest == "methods")
+    assert tuple(methods.choices) == METHODS

@@ -203,20 +203,21 @@ class _QuadraticLoss:
 
     frame_steps = 2
 
-    def __init__(self, blow_up_at: int | None = None):
+    def __init__(self, blow_up_at: int | None = None, spike_at: tuple[int, ...] = ()):
         sim = cg.Simulator(cg.load_scene("wind", material=INITIAL_GUESS))
         self.material = AsinhMaterial(sim.params)
         self.target = torch.linspace(-0.3, 0.3, 40, dtype=torch.float64)
         self.weights = torch.logspace(-6, -5, 40, dtype=torch.float64)
         self.rollouts = self.steps = 0
-        self.blow_up_at = blow_up_at
+        self.blow_up_at, self.spike_at = blow_up_at, spike_at
 
     def __call__(self, theta, horizon):
         self.rollouts += 1
         self.steps += horizon * self.frame_steps
         if self.rollouts == self.blow_up_at:
             raise cg.SimulationError(3, "runaway velocity")
-        return (self.weights * (theta - self.target) ** 2).sum()
+        value = (self.weights * (theta - self.target) ** 2).sum()
+        return 1e4 * value if self.rollouts in self.spike_at else value
 
 
 def test_sgd_rejects_uphill_steps_and_blow_ups():
@@ -251,16 +252,31 @@ def test_lbfgs_restarts_from_the_last_iterate_after_a_blow_up():
 
 def test_adam_recovers_from_a_blow_up_and_returns_its_best_point():
     """Adam on a quadratic whose 40 curvatures span a decade (the per-entry scaling it is there
-    for): a blow-up is recorded (loss None) and the run goes on from the last point that
-    simulated; the estimate is the lowest loss seen, far below the start; a blow-up of the very
-    first evaluation is raised."""
+    for): a blow-up is recorded (loss None), and the next step is a shorter one from the last
+    point that simulated, with its gradient (no second rollout there); the estimate is the
+    lowest loss seen, far below the start; a blow-up of the very first evaluation is raised."""
     settings = EstimationSettings(frames_input=1, max_iterations=60, adam_learning_rate=0.05)
     run = estimate_adam(_QuadraticLoss(blow_up_at=6), settings)
     failed = [entry for entry in run.history if entry["loss"] is None]
     assert len(failed) == 1 and "runaway velocity" in failed[0]["failure"] and failed[0]["iteration"] == 5
-    assert run.history[6]["density"] == run.history[4]["density"]  # back to the last point that simulated
+    density = [entry["density"] for entry in run.history]
+    assert 0 < abs(density[6] - density[4]) < abs(density[5] - density[4])  # a shorter step from the last good point
+    assert run.rollouts == len(run.history) == 60
     best = min(entry["loss"] for entry in run.history if entry["loss"] is not None)
     final = float(_QuadraticLoss()(run.theta, 1))
     assert final == best < 0.05 * run.history[0]["loss"]
     with pytest.raises(cg.SimulationError):
         estimate_adam(_QuadraticLoss(blow_up_at=1), settings)
+
+
+def test_adam_undoes_a_catastrophic_step_and_stops_after_five_failures_in_a_row():
+    """A step whose loss jumps 10⁴-fold is a failed step like a blow-up (recorded with its loss
+    and the reason, undone); five failed steps in a row end the run at its best point."""
+    settings = EstimationSettings(frames_input=1, max_iterations=60, adam_learning_rate=0.05)
+    run = estimate_adam(_QuadraticLoss(spike_at=(4,)), settings)
+    failed = [entry for entry in run.history if "failure" in entry]
+    assert [entry["iteration"] for entry in failed] == [3] and "over 100 × the last good point" in failed[0]["failure"]
+    assert len(run.history) == 60 and float(_QuadraticLoss()(run.theta, 1)) < 0.05 * run.history[0]["loss"]
+    run = estimate_adam(_QuadraticLoss(spike_at=(4, 5, 6, 7, 8)), settings)
+    assert len(run.history) == 8 and run.stop_reason == "5 failed steps in a row"
+    assert float(_QuadraticLoss()(run.theta, 1)) == min(entry["loss"] for entry in run.history[:3])

@@ -154,6 +154,12 @@ class HorizonLoss:
 
 Progress = Callable[[dict[str, Any]], None]
 
+CATASTROPHIC_RISE = 100.0
+"""Adam: a step whose loss is more than this many times its start point's failed (one more
+frame of horizon raises a per-frame mean loss by far less)."""
+FAILURES_IN_A_ROW = 5
+"""Adam: this many failed steps in a row end the run."""
+
 
 def estimate_sgd(loss: HorizonLoss, settings: EstimationSettings, progress: Progress | None = None) -> EstimationRun:
     """Ours: SGD with momentum on the simulator's gradient, bold-driver learning rate.
@@ -204,40 +210,54 @@ def estimate_adam(loss: HorizonLoss, settings: EstimationSettings, progress: Pro
     start on gray-interlock, 10 frames: ∂loss/∂θ is 1.7e-3 for the density, 1e-4–5e-4 for the
     stretching table's first row, 1e-7–6e-6 for the bending table), so one learning rate of
     SGD hardly moves the bending and the weakly coupled entries; Adam scales each entry's step
-    by its gradient's running RMS. Every loss evaluation takes a step (no rejection); the
-    estimate is the point of lowest loss on the last horizon reached (a longer horizon is a new
-    loss). A step whose simulation blows up (``SimulationError``, recorded with loss ``None``)
-    goes back to the last point that simulated, and the step size is cut by ``lr_decrease``.
+    by its gradient's running RMS. Every loss evaluation takes a step (no rejection of uphill
+    steps); the estimate is the point of lowest loss on the last horizon reached (a longer
+    horizon is a new loss). A *failed* step — its simulation blew up (``SimulationError``,
+    recorded with loss ``None``), or its loss is more than ``CATASTROPHIC_RISE`` times that of
+    the point it was taken from (recorded with its loss and a ``failure``) — is undone: the next
+    step is taken from that point, with its gradient (no second rollout), and a step size cut
+    by ``lr_decrease``. ``FAILURES_IN_A_ROW`` failed steps in a row end the run.
     """
     theta = loss.material.zeros().requires_grad_(True)
     optimizer = torch.optim.Adam([theta], lr=settings.adam_learning_rate)
     schedule = _Schedule(settings)
     run = EstimationRun(theta=theta)
     best: tuple[torch.Tensor, float] | None = None
-    last_good: torch.Tensor | None = None
+    last_good: tuple[torch.Tensor, torch.Tensor, float] | None = None  # θ, its gradient, its loss
+    failures = 0
     clock, cpu = time.perf_counter(), time.process_time()
     while True:
         horizon = schedule.horizon
         optimizer.zero_grad()
         current = _evaluate(loss, theta, horizon, settings, run, clock, can_fail=last_good is not None)
-        if not math.isinf(current):
-            last_good = theta.detach().clone()
+        failed = math.isinf(current) or (last_good is not None and current > CATASTROPHIC_RISE * last_good[2])
+        if failed:
+            failures += 1
+            run.history[-1].setdefault(
+                "failure", f"loss {current:.3g} m², over {CATASTROPHIC_RISE:g} × the last good point's {last_good[2]:.3g} m²"
+            )
+        else:
+            failures = 0
+            last_good = (theta.detach().clone(), theta.grad.detach().clone(), current)
             if best is None or current < best[1]:
-                best = (last_good, current)
+                best = (last_good[0], current)
         if progress is not None:
             progress(run.history[-1])
-        if schedule.update(current, run, loss):
+        if failures >= FAILURES_IN_A_ROW:
+            run.stop_reason = f"{failures} failed steps in a row"
             break
-        if math.isinf(current):
+        if schedule.update(math.inf if failed else current, run, loss):
+            break
+        if failed:
             with torch.no_grad():
-                theta.copy_(last_good)
+                theta.copy_(last_good[0])
+            theta.grad = last_good[1].clone()
             for group in optimizer.param_groups:
                 group["lr"] *= settings.lr_decrease
-            continue
         optimizer.step()
         if schedule.horizon != horizon:
             best = None  # a longer horizon is a new loss
-    run.theta = best[0] if best is not None else last_good  # None only after a blow-up on a new horizon
+    run.theta = best[0] if best is not None else last_good[0]  # no best: a new horizon with only failed steps
     run.wall_s, run.cpu_s = time.perf_counter() - clock, time.process_time() - cpu
     return run
 

@@ -152,7 +152,7 @@ def format_table(result: dict[str, Any]) -> str:
             for method in methods if method in summary
         ]
 
-    order = [m for m in ("baseline", "lbfgs_fd", "ours", "ours_lbfgs", "ours_adam") if m in result["summary"]]
+    order = [m for m in METHODS if m in result["summary"]]
     source = "simulated observations" if result["observed_frames"] is None else f"observed frames {result['observed_frames']}"
     lines = [
         f"clothgrad ({result['dialect']} dialect, {len(result['fabrics'])} fabric(s), {source}; this machine):",

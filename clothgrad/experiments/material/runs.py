@@ -17,9 +17,11 @@ from clothgrad.experiments.material.metrics import PARAMETER_METRICS, parameter_
 from clothgrad.experiments.material.observations import Observation, read_observation, simulate_observation
 from clothgrad.experiments.material.parametrization import AsinhMaterial
 
-METHODS: tuple[str, ...] = ("ours", "lbfgs_fd", "baseline", "ours_lbfgs", "ours_adam")
-"""The methods: SGD on gradients through the simulator (the paper's), finite-difference L-BFGS,
-the physical estimate, and, beyond the paper, L-BFGS and Adam on the simulator's gradients."""
+METHODS: tuple[str, ...] = ("baseline", "lbfgs_fd", "ours", "ours_lbfgs", "ours_adam")
+"""The methods, in Table 2's order: the physical estimate, finite-difference L-BFGS, SGD on
+gradients through the simulator (the paper's), and, beyond the paper, L-BFGS and Adam on the
+simulator's gradients (the command line's choices, which load without torch, repeat them; a
+test keeps the two equal)."""
 
 PAPER_METHODS: tuple[str, ...] = ("ours", "lbfgs_fd", "baseline")
 """The paper's three methods (the default)."""
