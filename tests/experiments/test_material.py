@@ -203,13 +203,13 @@ class _QuadraticLoss:
 
     frame_steps = 2
 
-    def __init__(self, blow_up_at: int | None = None, spike_at: tuple[int, ...] = ()):
+    def __init__(self, blow_up_at: int | None = None, spike_at: tuple[int, ...] = (), spike: float = 1e4):
         sim = cg.Simulator(cg.load_scene("wind", material=INITIAL_GUESS))
         self.material = AsinhMaterial(sim.params)
         self.target = torch.linspace(-0.3, 0.3, 40, dtype=torch.float64)
         self.weights = torch.logspace(-6, -5, 40, dtype=torch.float64)
         self.rollouts = self.steps = 0
-        self.blow_up_at, self.spike_at = blow_up_at, spike_at
+        self.blow_up_at, self.spike_at, self.spike = blow_up_at, spike_at, spike
 
     def __call__(self, theta, horizon):
         self.rollouts += 1
@@ -217,7 +217,7 @@ class _QuadraticLoss:
         if self.rollouts == self.blow_up_at:
             raise cg.SimulationError(3, "runaway velocity")
         value = (self.weights * (theta - self.target) ** 2).sum()
-        return 1e4 * value if self.rollouts in self.spike_at else value
+        return self.spike * value if self.rollouts in self.spike_at else value
 
 
 def test_sgd_rejects_uphill_steps_and_blow_ups():
@@ -280,3 +280,14 @@ def test_adam_undoes_a_catastrophic_step_and_stops_after_five_failures_in_a_row(
     run = estimate_adam(_QuadraticLoss(spike_at=(4, 5, 6, 7, 8)), settings)
     assert len(run.history) == 8 and run.stop_reason == "5 failed steps in a row"
     assert float(_QuadraticLoss()(run.theta, 1)) == min(entry["loss"] for entry in run.history[:3])
+
+
+def test_adam_starts_a_longer_horizon_from_the_last_ones_best_point():
+    """Losses 20× too high (not a failure) for four evaluations make the plateau rule add a
+    frame: the longer horizon's first point is the best point of the shorter one, not the
+    last iterate."""
+    settings = EstimationSettings(frames_input=2, max_iterations=12, adam_learning_rate=0.05, loss_threshold=1e-30)
+    run = estimate_adam(_QuadraticLoss(spike_at=(5, 6, 7, 8), spike=20.0), settings)
+    horizons = [entry["horizon"] for entry in run.history]
+    assert horizons[:7] == [1] * 7 and horizons[7] == 2
+    assert run.history[7]["density"] == run.history[3]["density"]  # the best of horizon 1

@@ -216,7 +216,11 @@ def estimate_adam(loss: HorizonLoss, settings: EstimationSettings, progress: Pro
     recorded with loss ``None``), or its loss is more than ``CATASTROPHIC_RISE`` times that of
     the point it was taken from (recorded with its loss and a ``failure``) — is undone: the next
     step is taken from that point, with its gradient (no second rollout), and a step size cut
-    by ``lr_decrease``. ``FAILURES_IN_A_ROW`` failed steps in a row end the run.
+    by ``lr_decrease``. ``FAILURES_IN_A_ROW`` failed steps in a row end the run. A longer
+    horizon starts from the best point of the last one (with Adam's moments reset) when the
+    last iterate is not that point: in the paper's dialect tango-red-jet-set climbed from 1e-5
+    to 0.15 m² in ten steps, each under the failure threshold, carried by Adam's momentum while
+    the plateau rule kept adding frames, and never came back.
     """
     theta = loss.material.zeros().requires_grad_(True)
     optimizer = torch.optim.Adam([theta], lr=settings.adam_learning_rate)
@@ -254,8 +258,16 @@ def estimate_adam(loss: HorizonLoss, settings: EstimationSettings, progress: Pro
             theta.grad = last_good[1].clone()
             for group in optimizer.param_groups:
                 group["lr"] *= settings.lr_decrease
-        optimizer.step()
-        if schedule.horizon != horizon:
+        new_horizon = schedule.horizon != horizon
+        if new_horizon and best is not None and best[1] < current:
+            # a longer horizon starts from the last one's best point, with fresh moments: a run
+            # of uphill steps goes on by momentum while the plateau rule adds frames
+            with torch.no_grad():
+                theta.copy_(best[0])
+            optimizer.state.clear()
+        else:
+            optimizer.step()
+        if new_horizon:
             best = None  # a longer horizon is a new loss
     run.theta = best[0] if best is not None else last_good[0]  # no best: a new horizon with only failed steps
     run.wall_s, run.cpu_s = time.perf_counter() - clock, time.process_time() - cpu
