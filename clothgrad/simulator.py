@@ -286,6 +286,10 @@ class Simulator:
 
         self._stats = {}
         self._fallback_warned = False
+        # every rollout grows its contact pattern from the static one: a rollout's bits do not
+        # depend on the contacts of earlier ones (a pattern with their blocks factorizes with
+        # other rounding, 1e-11 m apart after 100 wind steps, enough to decide a blow-up)
+        self._contact_pattern = GrowingPattern(self.model.pattern)
         positions = [state.x]
         segment = checkpoint_every or num_steps
         done = 0

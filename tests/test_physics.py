@@ -108,6 +108,20 @@ def test_rollouts_are_bitwise_deterministic():
     assert torch.equal(results[0][1], results[1][1])
 
 
+def test_rollouts_with_contacts_do_not_depend_on_earlier_rollouts():
+    """The wind scene with self-contact (tango, paper's dialect): a second rollout of the same
+    simulator gives the bits of the first and of a fresh simulator's, though the first grew the
+    matrix pattern by its contact blocks."""
+    scene = cg.load_scene("wind", material="tango-red-jet-set", dialect="diffsim")
+    sim = cg.Simulator(scene)
+    with torch.no_grad():
+        first = sim.rollout(60)
+        assert sum(sim.stats()["proximity_pairs"]) > 0
+        second = sim.rollout(60)
+        fresh = cg.Simulator(scene).rollout(60)
+    assert torch.equal(first, second) and torch.equal(first, fresh)
+
+
 def test_blow_up_raises_with_the_step_number():
     """A runaway simulation raises SimulationError naming the step, never returns NaN silently."""
     sim = cg.Simulator(hanging_sheet(3), max_speed=50.0)
