@@ -177,7 +177,7 @@ def test_material_method_choices_are_the_experiments_methods():
     from clothgrad.experiments.material import METHODS
 
     parser = _build_parser()
-    experiment = next(a for a in parser._subparsers._group_actions[0].choices["experiment"]._subparsers._group_actions)
-    material = experiment.choices["material"]
+    experiments = parser._subparsers._group_actions[0].choices["experiment"]._subparsers._group_actions[0]
+    material = experiments.choices["material"]
     methods = next(a for a in material._actions if a.dest == "methods")
     assert tuple(methods.choices) == METHODS
