@@ -237,9 +237,10 @@ def estimate_adam(loss: HorizonLoss, settings: EstimationSettings, progress: Pro
         failed = math.isinf(current) or (last_good is not None and current > CATASTROPHIC_RISE * last_good[2])
         if failed:
             failures += 1
-            run.history[-1].setdefault(
-                "failure", f"loss {current:.3g} m², over {CATASTROPHIC_RISE:g} × the last good point's {last_good[2]:.3g} m²"
-            )
+            if not math.isinf(current):  # a blow-up's entry carries its error already
+                run.history[-1]["failure"] = (
+                    f"loss {current:.3g} m², over {CATASTROPHIC_RISE:g} × the last good point's {last_good[2]:.3g} m²"
+                )
         else:
             failures = 0
             last_good = (theta.detach().clone(), theta.grad.detach().clone(), current)
