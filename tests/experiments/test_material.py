@@ -261,7 +261,7 @@ def test_adam_recovers_from_a_blow_up_and_returns_its_best_point():
     assert len(failed) == 1 and "runaway velocity" in failed[0]["failure"] and failed[0]["iteration"] == 5
     density = [entry["density"] for entry in run.history]
     assert 0 < abs(density[6] - density[4]) < abs(density[5] - density[4])  # a shorter step from the last good point
-    assert run.rollouts == len(run.history) == 60
+    assert run.rollouts == len(run.history) <= 60  # one rollout per iteration (none for the undone step)
     best = min(entry["loss"] for entry in run.history if entry["loss"] is not None)
     final = float(_QuadraticLoss()(run.theta, 1))
     assert final == best < 0.05 * run.history[0]["loss"]
@@ -291,3 +291,17 @@ def test_adam_starts_a_longer_horizon_from_the_last_ones_best_point():
     horizons = [entry["horizon"] for entry in run.history]
     assert horizons[:7] == [1] * 7 and horizons[7] == 2
     assert run.history[7]["density"] == run.history[3]["density"]  # the best of horizon 1
+
+
+def test_adam_goes_back_to_its_best_point_after_a_stall():
+    """From the sixth evaluation on every loss reads 50× too high (under the failure
+    threshold): after ``adam_patience`` (10) evaluations without a new best the iterate goes
+    back to the best point and takes a shorter step from there; the estimate is that point."""
+    settings = EstimationSettings(frames_input=1, max_iterations=30, adam_learning_rate=0.05)
+    quadratic = _QuadraticLoss(spike_at=tuple(range(6, 100)), spike=50.0)
+    run = estimate_adam(quadratic, settings)
+    assert not any("failure" in entry for entry in run.history)
+    density = [entry["density"] for entry in run.history]
+    for stall in (14, 24):  # evaluations 5 … 14 and 15 … 24 bring no new best
+        assert abs(density[stall + 1] - density[4]) < abs(density[5] - density[4]) < abs(density[stall] - density[4])
+    assert float(_QuadraticLoss()(run.theta, 1)) == run.history[4]["loss"]
