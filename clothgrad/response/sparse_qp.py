@@ -245,11 +245,16 @@ class _NormalMatrix:
     """``W + δ₁ I + Gᵀ D G`` for changing diagonal ``D`` on a fixed pattern, factorized by CHOLMOD.
 
     Its lower triangle is a sum over the rows j of G of ``D_j g_ja g_jb`` (a ≥ b): the products of
-    every row's nonzero pairs and their places in the matrix are computed once.
+    every row's nonzero pairs and their places in the matrix are computed once. The pattern is
+    found on blocks of columns: a zone's rows hold all three coordinates of each of their
+    vertices, so its pattern is made of 3 × 3 blocks, found from the 10 vertex pairs of a row
+    instead of its 78 coordinate pairs (the sort that finds them was ~70 % of the setup);
+    any other ``G`` is read with blocks of one column.
     """
 
     def __init__(self, G: sp.csr_matrix, diagonal: np.ndarray):
         m, n = G.shape
+        b = _block_size(G)
         counts = np.diff(G.indptr)
         width = int(counts.max(initial=0))
         # the rows padded to one width: slot k of row j is its k-th nonzero (sorted by column)
@@ -259,20 +264,52 @@ class _NormalMatrix:
         first, second = np.tril_indices(width)  # slot pairs with first >= second: column a >= b
         pair_valid = valid[:, first] & valid[:, second]
         pair_first, pair_second = entry[:, first][pair_valid], entry[:, second][pair_valid]
-        keys = np.concatenate([G.indices[pair_first] * n + G.indices[pair_second], np.arange(n) * (n + 1)])
+        # the same on blocks: block slot k of row j holds its slots b k … b k + b − 1
+        blocks = n // b
+        block_valid = valid[:, ::b]
+        block_of = np.where(block_valid, G.indices[entry[:, ::b]] // b, 0)
+        block_first, block_second = np.tril_indices(block_valid.shape[1])
+        block_pair_valid = block_valid[:, block_first] & block_valid[:, block_second]
+        keys = np.concatenate([
+            (block_of[:, block_first] * blocks + block_of[:, block_second])[block_pair_valid],
+            np.arange(blocks) * (blocks + 1),  # every diagonal block, for W's diagonal
+        ])
         unique, target = _unique_inverse(keys)
-        self._pattern = CholeskyPattern(unique // n, unique % n, n)
+        block_pair = np.full(block_pair_valid.shape, -1, dtype=np.int64)
+        block_pair[block_pair_valid] = target[: keys.size - blocks]
+        # a block (A, B) holds b² entries, a diagonal one (A, A) its b (b + 1) / 2 lower ones
+        block_rows, block_cols = unique // blocks, unique % blocks
+        off_r, off_c = np.divmod(np.arange(b * b), b)
+        diag_r, diag_c = np.tril_indices(b)
+        diagonal_block = block_rows == block_cols
+        sizes = np.where(diagonal_block, diag_r.size, b * b)
+        offset = np.concatenate([[0], np.cumsum(sizes)])
+        in_block_r = np.where(diagonal_block[:, None], np.pad(diag_r, (0, b * b - diag_r.size)), off_r)
+        in_block_c = np.where(diagonal_block[:, None], np.pad(diag_c, (0, b * b - diag_c.size)), off_c)
+        within = np.arange(b * b)[None, :] < sizes[:, None]
+        self._pattern = CholeskyPattern(
+            (b * block_rows[:, None] + in_block_r)[within], (b * block_cols[:, None] + in_block_c)[within], n,
+        )
         # the place of each entry of the pattern in CHOLMOD's order
-        place = np.empty(unique.size, dtype=np.int64)
-        place[self._pattern.order] = np.arange(unique.size)
+        place = np.empty(offset[-1], dtype=np.int64)
+        place[self._pattern.order] = np.arange(offset[-1])
+        # each coordinate pair's entry: its block pair's first entry plus its place in the block,
+        # which depends on the slots alone (a row's two block slots hold distinct blocks)
+        first_block, second_block = first // b, second // b
+        r, c = first % b, second % b
+        local = np.where(first_block == second_block, r * (r + 1) // 2 + c, b * r + c)
+        block_offset = offset[np.maximum(block_pair, 0)]
+        pair_entry = (block_offset[:, first_block * (first_block + 1) // 2 + second_block] + local)[pair_valid]
         # the matrix values in CHOLMOD's order are ``products @ D`` plus the diagonal; column j of
         # ``products`` holds the pairs of row j, which come row by row: it is built as it is
         pairs_per_row = np.concatenate([[0], np.cumsum(pair_valid.sum(1))])
         self._products = sp.csc_matrix(
-            (G.data[pair_first] * G.data[pair_second], place[target[: pair_first.size]], pairs_per_row),
-            shape=(unique.size, m),
+            (G.data[pair_first] * G.data[pair_second], place[pair_entry], pairs_per_row),
+            shape=(offset[-1], m),
         )
-        self._diagonal_place = place[target[pair_first.size :]]
+        coordinate_r = np.arange(n) % b
+        diagonal_blocks = target[keys.size - blocks :][np.arange(n) // b]
+        self._diagonal_place = place[offset[diagonal_blocks] + coordinate_r * (coordinate_r + 1) // 2 + coordinate_r]
         self._diagonal = diagonal
         self._factor = self._pattern.analyse()
 
@@ -285,6 +322,17 @@ class _NormalMatrix:
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         return cholesky_solve(self._factor, rhs)
+
+
+def _block_size(G: sp.csr_matrix) -> int:
+    """3 where every row of ``G`` holds whole aligned column triples (3 k … 3 k + 2, a zone's
+    vertex coordinates), else 1."""
+    m, n = G.shape
+    if n % 3 or np.any(G.indptr % 3):
+        return 1
+    triples = G.indices.reshape(-1, 3)
+    aligned = np.all(triples[:, 0] % 3 == 0) and np.all(triples[:, 1:] == triples[:, :1] + np.arange(1, 3))
+    return 3 if aligned else 1
 
 
 def _unique_inverse(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -199,17 +199,20 @@ def test_ray_sweep_equals_the_serial_run(tmp_path):
 
 class _QuadraticLoss:
     """A stand-in for HorizonLoss: ``(θ − θ*)ᵀ D (θ − θ*)`` [m²] with the simulator-free
-    interface the optimizers use; call ``blow_up_at`` raises ``SimulationError`` instead."""
+    interface the optimizers use; call ``blow_up_at`` raises ``SimulationError`` instead, calls
+    ``spike_at`` return the loss times ``spike`` (one factor, or one per call)."""
 
     frame_steps = 2
 
-    def __init__(self, blow_up_at: int | None = None, spike_at: tuple[int, ...] = (), spike: float = 1e4):
+    def __init__(self, blow_up_at: int | None = None, spike_at: tuple[int, ...] = (),
+                 spike: float | tuple[float, ...] = 1e4):
         sim = cg.Simulator(cg.load_scene("wind", material=INITIAL_GUESS))
         self.material = AsinhMaterial(sim.params)
         self.target = torch.linspace(-0.3, 0.3, 40, dtype=torch.float64)
         self.weights = torch.logspace(-6, -5, 40, dtype=torch.float64)
         self.rollouts = self.steps = 0
-        self.blow_up_at, self.spike_at, self.spike = blow_up_at, spike_at, spike
+        self.blow_up_at = blow_up_at
+        self.spikes = dict(zip(spike_at, spike)) if isinstance(spike, tuple) else dict.fromkeys(spike_at, spike)
 
     def __call__(self, theta, horizon):
         self.rollouts += 1
@@ -217,7 +220,7 @@ class _QuadraticLoss:
         if self.rollouts == self.blow_up_at:
             raise cg.SimulationError(3, "runaway velocity")
         value = (self.weights * (theta - self.target) ** 2).sum()
-        return self.spike * value if self.rollouts in self.spike_at else value
+        return self.spikes.get(self.rollouts, 1.0) * value
 
 
 def test_sgd_rejects_uphill_steps_and_blow_ups():
@@ -282,26 +285,15 @@ def test_adam_undoes_a_catastrophic_step_and_stops_after_five_failures_in_a_row(
     assert float(_QuadraticLoss()(run.theta, 1)) == min(entry["loss"] for entry in run.history[:3])
 
 
-def test_adam_starts_a_longer_horizon_from_the_last_ones_best_point():
-    """Losses 20× too high (not a failure) for four evaluations make the plateau rule add a
-    frame: the longer horizon's first point is the best point of the shorter one, not the
-    last iterate."""
+def test_adam_starts_a_longer_horizon_from_the_last_ones_best_point_after_a_catastrophic_rise():
+    """Losses far too high for three evaluations (not failures: each under 100 × the one
+    before) make the plateau rule add a frame: when the last one is over 100 × the horizon's
+    best, the longer horizon's first point is that best point; after a milder rise (20 ×) it
+    is the next step from the last iterate."""
     settings = EstimationSettings(frames_input=2, max_iterations=12, adam_learning_rate=0.05, loss_threshold=1e-30)
-    run = estimate_adam(_QuadraticLoss(spike_at=(5, 6, 7, 8), spike=20.0), settings)
-    horizons = [entry["horizon"] for entry in run.history]
-    assert horizons[:7] == [1] * 7 and horizons[7] == 2
-    assert run.history[7]["density"] == run.history[3]["density"]  # the best of horizon 1
-
-
-def test_adam_goes_back_to_its_best_point_after_a_stall():
-    """From the sixth evaluation on every loss reads 50× too high (under the failure
-    threshold): after ``adam_patience`` (10) evaluations without a new best the iterate goes
-    back to the best point and takes a shorter step from there; the estimate is that point."""
-    settings = EstimationSettings(frames_input=1, max_iterations=30, adam_learning_rate=0.05)
-    quadratic = _QuadraticLoss(spike_at=tuple(range(6, 100)), spike=50.0)
-    run = estimate_adam(quadratic, settings)
-    assert not any("failure" in entry for entry in run.history)
-    density = [entry["density"] for entry in run.history]
-    for stall in (14, 24):  # evaluations 5 … 14 and 15 … 24 bring no new best
-        assert abs(density[stall + 1] - density[4]) < abs(density[5] - density[4]) < abs(density[stall] - density[4])
-    assert float(_QuadraticLoss()(run.theta, 1)) == run.history[4]["loss"]
+    for spike, restarts in (((30.0, 900.0, 27000.0, 27000.0), True), (20.0, False)):
+        run = estimate_adam(_QuadraticLoss(spike_at=(5, 6, 7, 8), spike=spike), settings)
+        assert not any("failure" in entry for entry in run.history)
+        horizons = [entry["horizon"] for entry in run.history]
+        assert horizons[:7] == [1] * 7 and horizons[7] == 2
+        assert (run.history[7]["density"] == run.history[3]["density"]) == restarts  # the best of horizon 1

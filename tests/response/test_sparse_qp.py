@@ -193,3 +193,35 @@ def test_unique_inverse_matches_numpy(high):
     expected_unique, expected_inverse = np.unique(keys, return_inverse=True)
     np.testing.assert_array_equal(unique, expected_unique)
     np.testing.assert_array_equal(inverse, expected_inverse)
+
+
+def _vertex_rows(m: int, vertices: int, seed: int) -> sp.csr_matrix:
+    """A zone-like G [m, 3 · vertices]: each row holds all three coordinates of 1–4 distinct
+    vertices (some values exactly 0, stored, as a normal with a zero component gives)."""
+    rng = np.random.default_rng(seed)
+    rows, cols, values = [], [], []
+    for j in range(m):
+        for v in rng.choice(vertices, size=rng.integers(1, 5), replace=False):
+            normal = rng.normal(size=3) * (rng.random(3) > 0.2)
+            rows += [j] * 3
+            cols += [3 * v, 3 * v + 1, 3 * v + 2]
+            values += list(rng.random() * normal)
+    return sp.csr_matrix((values, (rows, cols)), shape=(m, 3 * vertices))
+
+
+@pytest.mark.parametrize("broken", [False, True])
+def test_normal_matrix_on_vertex_blocks_is_the_normal_matrix(broken):
+    """The interior point's ``W + Gᵀ D G`` built on 3 × 3 vertex blocks (a zone's rows) solves
+    like the matrix assembled by SciPy; a G whose rows do not hold whole coordinate triples is
+    read column by column, with the same result."""
+    G = _vertex_rows(300, 80, seed=3)
+    if broken:  # drop one stored entry: its row no longer holds whole triples
+        G = sp.csr_matrix((np.delete(G.data, 4), np.delete(G.indices, 4), np.r_[G.indptr[:1], G.indptr[1:] - (G.indptr[1:] > 4)]),
+                          shape=G.shape)
+    assert sparse_qp._block_size(G) == (1 if broken else 3)
+    rng = np.random.default_rng(4)
+    diagonal, weights, rhs = rng.random(G.shape[1]) + 0.5, rng.random(G.shape[0]) + 0.1, rng.normal(size=G.shape[1])
+    normal = sparse_qp._NormalMatrix(G, diagonal)
+    normal.factorize(weights)
+    expected = sp.linalg.spsolve((sp.diags(diagonal) + G.T @ sp.diags(weights) @ G).tocsc(), rhs)
+    assert relative_error(normal.solve(rhs), expected) < 1e-12

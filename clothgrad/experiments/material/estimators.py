@@ -52,9 +52,7 @@ class EstimationSettings:
         learning_rate, momentum, lr_increase, lr_decrease: Ours: SGD with momentum, bold-driver
             learning rate (in units of θ per loss unit).
         adam_learning_rate: Adam's step size (in units of θ); ``lr_decrease`` cuts it after a
-            failed step and after a stall.
-        adam_patience: Adam: evaluations on one horizon without a new best point that make a
-            stall (back to the best point, a shorter step).
+            failed step.
         lbfgs_learning_rate, lbfgs_history, lbfgs_line_search, fd_step: L-BFGS with a strong-Wolfe
             line search of at most ``lbfgs_line_search`` further loss evaluations per iteration,
             on central differences with step ``fd_step`` in θ (a relative step of the parameter).
@@ -74,15 +72,14 @@ class EstimationSettings:
     lr_increase: float = 1.1
     lr_decrease: float = 0.5
     adam_learning_rate: float = 0.05
-    adam_patience: int = 10
     lbfgs_learning_rate: float = 1.0
     lbfgs_history: int = 10
     lbfgs_line_search: int = 5
     fd_step: float = 1e-4
 
     def __post_init__(self) -> None:
-        for name in ("frames_input", "frames_eval", "max_iterations", "plateau_iterations", "adam_patience",
-                     "lbfgs_history", "lbfgs_line_search"):
+        for name in ("frames_input", "frames_eval", "max_iterations", "plateau_iterations", "lbfgs_history",
+                     "lbfgs_line_search"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"EstimationSettings.{name} must be a positive int, got {value!r}")
@@ -214,24 +211,24 @@ def estimate_adam(loss: HorizonLoss, settings: EstimationSettings, progress: Pro
     stretching table's first row, 1e-7–6e-6 for the bending table), so one learning rate of
     SGD hardly moves the bending and the weakly coupled entries; Adam scales each entry's step
     by its gradient's running RMS. Every loss evaluation takes a step (no rejection of uphill
-    steps); the estimate is the point of lowest loss on the last horizon reached (a longer
-    horizon is a new loss). Three rules send the iterate back to an earlier point, each
-    dropping Adam's momentum (its first moment; the second, the per-entry scale, is kept, so
-    the next step is a short one along the gradient there, not a fresh Adam's step of the full
-    step size in every entry):
+    steps: on the full horizon Adam often wanders to 10–300 times its best loss and comes back
+    lower, and runs that went back to their best points instead ended worse, navy-sparkle-sweat
+    at 5–11 % in three of three); the estimate is the point of lowest loss on the last horizon
+    reached (a longer horizon is a new loss). Two rules send the iterate back to an earlier
+    point, each dropping Adam's momentum (its first moment; the second, the per-entry scale, is
+    kept, so the next step is a short one along the gradient there, not a fresh Adam's step of
+    the full step size in every entry):
 
     - A *failed* step — its simulation blew up (``SimulationError``, recorded with loss
       ``None``), or its loss is more than ``CATASTROPHIC_RISE`` times that of the point it was
       taken from (recorded with its loss and a ``failure``) — is undone: the next step is taken
       from that point with its gradient (no second rollout) and a step size cut by
       ``lr_decrease``. ``FAILURES_IN_A_ROW`` failed steps in a row end the run.
-    - A *stall* — ``adam_patience`` evaluations on one horizon without a new best — goes back
-      to that horizon's best point (its stored gradient) with the step size cut by
-      ``lr_decrease``: in 300-iteration runs Adam at a fixed step size often found its best
-      point on the full horizon early and then wandered at 10–10⁴ times that loss.
-    - A longer horizon starts from the best point of the last one: in the paper's dialect
-      tango-red-jet-set climbed from 1e-5 to 0.15 m² in ten steps, each under the failure
-      threshold, carried by Adam's momentum while the plateau rule kept adding frames.
+    - A longer horizon starts from the best point of the last one when the last iterate's loss
+      is over ``CATASTROPHIC_RISE`` times that point's: in the paper's dialect
+      tango-red-jet-set climbed from 1e-5 to 0.15 m² in ten steps (each under the failure
+      threshold, carried by Adam's momentum) while the plateau rule kept adding frames, and
+      never came back.
     """
     theta = loss.material.zeros().requires_grad_(True)
     optimizer = torch.optim.Adam([theta], lr=settings.adam_learning_rate)
@@ -239,7 +236,7 @@ def estimate_adam(loss: HorizonLoss, settings: EstimationSettings, progress: Pro
     run = EstimationRun(theta=theta)
     best: _Point | None = None  # of the current horizon
     last_good: _Point | None = None
-    failures = since_best = 0
+    failures = 0
     clock, cpu = time.perf_counter(), time.process_time()
     while True:
         horizon = schedule.horizon
@@ -256,9 +253,7 @@ def estimate_adam(loss: HorizonLoss, settings: EstimationSettings, progress: Pro
             failures = 0
             last_good = _Point(theta.detach().clone(), theta.grad.detach().clone(), current)
             if best is None or current < best.loss:
-                best, since_best = last_good, 0
-            else:
-                since_best += 1
+                best = last_good
         if progress is not None:
             progress(run.history[-1])
         if failures >= FAILURES_IN_A_ROW:
@@ -266,22 +261,18 @@ def estimate_adam(loss: HorizonLoss, settings: EstimationSettings, progress: Pro
             break
         if schedule.update(math.inf if failed else current, run, loss):
             break
-        stalled = since_best >= settings.adam_patience
-        if failed or stalled:
+        if failed:
             for group in optimizer.param_groups:
                 group["lr"] *= settings.lr_decrease
         if schedule.horizon != horizon:
             start = best if best is not None else last_good  # no best: only failed steps on this horizon
-            if failed or start.loss < current:
+            if failed or current > CATASTROPHIC_RISE * start.loss:
                 _go_back(optimizer, theta, start, step=False)  # the longer horizon is evaluated there
             else:
                 optimizer.step()
-            best, since_best = None, 0  # a longer horizon is a new loss
+            best = None  # a longer horizon is a new loss
         elif failed:
             _go_back(optimizer, theta, last_good, step=True)
-        elif stalled:
-            _go_back(optimizer, theta, best, step=True)
-            since_best = 0
         else:
             optimizer.step()
     final = best if best is not None else last_good  # no best: a new horizon with only failed steps
