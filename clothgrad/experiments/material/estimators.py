@@ -211,7 +211,7 @@ def estimate_adam(loss: HorizonLoss, settings: EstimationSettings, progress: Pro
     stretching table's first row, 1e-7–6e-6 for the bending table), so one learning rate of
     SGD hardly moves the bending and the weakly coupled entries; Adam scales each entry's step
     by its gradient's running RMS. Every loss evaluation takes a step (no rejection of uphill
-    steps: on the full horizon Adam often wanders to 10–300 times its best loss and comes back
+    steps: on the full horizon Adam often wanders to 10–1,600 times its best loss and comes back
     lower, and runs that went back to their best points instead ended worse, navy-sparkle-sweat
     at 5–11 % in three of three); the estimate is the point of lowest loss on the last horizon
     reached (a longer horizon is a new loss). Two rules send the iterate back to an earlier
