@@ -248,7 +248,8 @@ class _NormalMatrix:
     every row's nonzero pairs and their places in the matrix are computed once. The pattern is
     found on blocks of columns: a zone's rows hold all three coordinates of each of their
     vertices, so its pattern is made of 3 × 3 blocks, found from the 10 vertex pairs of a row
-    instead of its 78 coordinate pairs (the sort that finds them was ~70 % of the setup);
+    instead of its 78 coordinate pairs (the sort of their keys was ~40 % of the setup in a
+    profile of the 64 × 64 pyramid's zone QPs);
     any other ``G`` is read with blocks of one column.
     """
 
@@ -275,7 +276,7 @@ class _NormalMatrix:
             np.arange(blocks) * (blocks + 1),  # every diagonal block, for W's diagonal
         ])
         unique, target = _unique_inverse(keys)
-        block_pair = np.full(block_pair_valid.shape, -1, dtype=np.int64)
+        block_pair = np.zeros(block_pair_valid.shape, dtype=np.int64)  # 0 where no pair (masked below)
         block_pair[block_pair_valid] = target[: keys.size - blocks]
         # a block (A, B) holds b² entries, a diagonal one (A, A) its b (b + 1) / 2 lower ones
         block_rows, block_cols = unique // blocks, unique % blocks
@@ -298,7 +299,7 @@ class _NormalMatrix:
         first_block, second_block = first // b, second // b
         r, c = first % b, second % b
         local = np.where(first_block == second_block, r * (r + 1) // 2 + c, b * r + c)
-        block_offset = offset[np.maximum(block_pair, 0)]
+        block_offset = offset[block_pair]
         pair_entry = (block_offset[:, first_block * (first_block + 1) // 2 + second_block] + local)[pair_valid]
         # the matrix values in CHOLMOD's order are ``products @ D`` plus the diagonal; column j of
         # ``products`` holds the pairs of row j, which come row by row: it is built as it is
@@ -327,8 +328,7 @@ class _NormalMatrix:
 def _block_size(G: sp.csr_matrix) -> int:
     """3 where every row of ``G`` holds whole aligned column triples (3 k … 3 k + 2, a zone's
     vertex coordinates), else 1."""
-    m, n = G.shape
-    if n % 3 or np.any(G.indptr % 3):
+    if G.shape[1] % 3 or np.any(G.indptr % 3):
         return 1
     triples = G.indices.reshape(-1, 3)
     aligned = np.all(triples[:, 0] % 3 == 0) and np.all(triples[:, 1:] == triples[:, :1] + np.arange(1, 3))
