@@ -23,7 +23,7 @@ from clothgrad.materials.lookup import stretching_grid
 from clothgrad.scene.spec import Scene
 from clothgrad.solver.implicit_euler import StepInputs, implicit_euler_step
 from clothgrad.solver.linear import LinearSolver
-from clothgrad.solver.patterns import GrowingPattern
+from clothgrad.solver.patterns import GrowingPattern, PatternCache
 from clothgrad.solver.project_outside import project_outside
 from clothgrad.state import PARAM_SHAPES, Params, State
 from clothgrad.validation import check_geometry, check_tensor
@@ -94,7 +94,8 @@ class Simulator:
         self.contact_gradients = contact_gradients
         self.model = Model(scene, dtype=dtype, device=self.device)
         self._linear_solver = LinearSolver()
-        self._contact_pattern = GrowingPattern(self.model.pattern)
+        self._patterns = PatternCache(self.model.pattern)
+        self._contact_pattern = GrowingPattern(self.model.pattern, self._patterns)
         self.collisions_enabled = "collision" not in scene.disable
         self._detector = ImpactDetector(self.model.primitives) if self.collisions_enabled else None
         self._response = ResponseSettings(
@@ -288,8 +289,9 @@ class Simulator:
         self._fallback_warned = False
         # every rollout grows its contact pattern from the static one: a rollout's bits do not
         # depend on the contacts of earlier ones (a pattern with their blocks factorizes with
-        # other rounding, 1e-11 m apart after 100 wind steps, enough to decide a blow-up)
-        self._contact_pattern = GrowingPattern(self.model.pattern)
+        # other rounding, 1e-11 m apart after 100 wind steps, enough to decide a blow-up); the
+        # patterns it meets again come from the cache, analysed
+        self._contact_pattern = GrowingPattern(self.model.pattern, self._patterns)
         positions = [state.x]
         segment = checkpoint_every or num_steps
         done = 0
@@ -352,7 +354,7 @@ class Simulator:
             contact_gradients=self.contact_gradients == "full",
             geometry_x=geometry_x,
             linear_solver=self._linear_solver,
-            contact_pattern=None if recomputed else self._contact_pattern,
+            contact_pattern=GrowingPattern(self.model.pattern, self._patterns) if recomputed else self._contact_pattern,
             stretching_grid=stretching_grid,
         )
         clock = time.perf_counter()

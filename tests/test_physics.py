@@ -122,6 +122,26 @@ def test_rollouts_with_contacts_do_not_depend_on_earlier_rollouts():
     assert torch.equal(first, second) and torch.equal(first, fresh)
 
 
+def test_a_recorded_rollout_meeting_the_patterns_of_an_earlier_one_analyses_nothing_again():
+    """With gradients (every step keeps its own factor for the adjoint solve): the second of two
+    identical rollouts with self-contact reuses the analysed contact patterns and the factors
+    the first one's backward released, and gives the same bits and gradients."""
+    sim = cg.Simulator(cg.load_scene("wind", material="tango-red-jet-set", dialect="diffsim"))
+    results, analysis_seconds = [], []
+    for _ in range(2):
+        params = sim.default_params()
+        params.density.requires_grad_(True)
+        xs = sim.rollout(40, params=params)
+        (grad,) = torch.autograd.grad(xs[-1].square().sum(), params.density)
+        stats = sim.stats()
+        results.append((xs.detach(), grad))
+        analysis_seconds.append(sum(stats["analysis_seconds"]))
+        del xs
+    assert sum(stats["proximity_pairs"]) > 0
+    assert analysis_seconds[0] > 0 and analysis_seconds[1] == 0
+    assert torch.equal(results[0][0], results[1][0]) and torch.equal(results[0][1], results[1][1])
+
+
 def test_blow_up_raises_with_the_step_number():
     """A runaway simulation raises SimulationError naming the step, never returns NaN silently."""
     sim = cg.Simulator(hanging_sheet(3), max_speed=50.0)

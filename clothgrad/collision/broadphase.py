@@ -32,6 +32,7 @@ For impacts (``impact_candidates``) three things keep the work small:
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Any
 
 import torch
 import warp as wp
@@ -249,46 +250,56 @@ def swept_boxes(x0: torch.Tensor, x1: torch.Tensor, elements: torch.Tensor, thic
     return corners.amin(dim=1) - thickness, corners.amax(dim=1) + thickness
 
 
-def element_boxes(
-    x0: torch.Tensor, x1: torch.Tensor, x1_boxes: torch.Tensor, elements: torch.Tensor, margin: float,
-    tree_lower: torch.Tensor | None = None, tree_upper: torch.Tensor | None = None,
-) -> tuple[EndBoxes, torch.Tensor, torch.Tensor]:
-    """Both boxes of every element, in one kernel launch: its ``EndBoxes`` of the motion
-    ``x0 → x1`` and its float32 tree box, swept from ``x0`` to ``x1_boxes`` and inflated by
-    ``margin`` (``swept_boxes`` rounded to float32).
+class ElementBoxes:
+    """The boxes of one set of elements (faces, edges or vertices), in buffers kept from call to
+    call: the ``EndBoxes`` of a motion ``x0 → x1`` and the float32 tree boxes, swept from ``x0``
+    to ``x1_boxes`` and inflated (``swept_boxes`` rounded to float32), with the BVH over them
+    (built on the first ``fit``, refitted after: the topology is fixed).
+
+    The Warp views of the buffers are made once: wrapping a tensor for Warp costs 5–15 µs, and
+    a broad-phase call used to wrap ~36 of them (a third of its time on the 289-vertex wind mesh).
 
     Args:
-        x0, x1, x1_boxes: Positions [m], float64 [N, 3] (contiguous).
         elements: Vertex indices, int32 [M, k] (contiguous; k = 1 for vertices).
-        margin: Inflation of the tree boxes [m].
-        tree_lower, tree_upper: float32 [M, 3] buffers to write the tree boxes into (a tree
-            refitted from them); ``None``: new ones.
 
-    Returns:
-        ``(end_boxes, tree_lower, tree_upper)``.
+    Attributes:
+        end_boxes: The ``EndBoxes`` of the last ``fit`` (its arrays are ``slab_lower``,
+            ``slab_upper`` float64 [M, _TIME_SLABS + 1, 3] and ``scale`` float64 [M]).
+        tree: The tree boxes (``tree.lower``, ``tree.upper``, float32 [M, 3]) and their BVH
+            (``tree.bvh``, from the first ``fit`` on).
     """
-    count, device = elements.shape[0], x0.device
-    boxes = EndBoxes()
-    lower = torch.empty(count, _TIME_SLABS + 1, 3, dtype=torch.float64, device=device)
-    upper = torch.empty_like(lower)
-    scale = torch.empty(count, dtype=torch.float64, device=device)
-    boxes.lower = wp.from_torch(lower, dtype=wp.vec3d)
-    boxes.upper = wp.from_torch(upper, dtype=wp.vec3d)
-    boxes.scale = wp.from_torch(scale)
-    if tree_lower is None:
+
+    def __init__(self, elements: torch.Tensor):
+        count, device = elements.shape[0], elements.device
+        self.elements = elements
+        self.elements_array = wp.from_torch(elements, dtype=wp.int32)
+        self.slab_lower = torch.empty(count, _TIME_SLABS + 1, 3, dtype=torch.float64, device=device)
+        self.slab_upper = torch.empty_like(self.slab_lower)
+        self.scale = torch.empty(count, dtype=torch.float64, device=device)
+        self.end_boxes = EndBoxes()
+        self.end_boxes.lower = wp.from_torch(self.slab_lower, dtype=wp.vec3d)
+        self.end_boxes.upper = wp.from_torch(self.slab_upper, dtype=wp.vec3d)
+        self.end_boxes.scale = wp.from_torch(self.scale)
         tree_lower = torch.empty(count, 3, dtype=torch.float32, device=device)
-        tree_upper = torch.empty_like(tree_lower)
-    if count:
-        wp.launch(
-            _element_box_kernel(), dim=count,
-            inputs=[
-                wp.from_torch(x0, dtype=wp.vec3d), wp.from_torch(x1, dtype=wp.vec3d),
-                wp.from_torch(x1_boxes, dtype=wp.vec3d), wp.from_torch(elements), wp.float64(margin),
-            ],
-            outputs=[boxes, wp.from_torch(tree_lower, dtype=wp.vec3), wp.from_torch(tree_upper, dtype=wp.vec3)],
-            device=wp.device_from_torch(device),
-        )
-    return boxes, tree_lower, tree_upper
+        self.tree = _BoxTree(tree_lower, torch.empty_like(tree_lower), build=False)
+        self._device = _warp_device(device)
+
+    def fit(self, x0: Any, x1: Any, x1_boxes: Any, margin: float) -> None:
+        """Compute both boxes of every element in one kernel launch and refit the tree.
+
+        Args:
+            x0, x1, x1_boxes: Positions [m], Warp vec3d arrays (or their ``from_torch``
+                descriptors) [N, 3].
+            margin: Inflation of the tree boxes [m].
+        """
+        if self.elements.shape[0]:
+            wp.launch(
+                _element_box_kernel(), dim=self.elements.shape[0],
+                inputs=[x0, x1, x1_boxes, self.elements_array, wp.float64(margin)],
+                outputs=[self.end_boxes, self.tree.lower_array, self.tree.upper_array],
+                device=self._device,
+            )
+        self.tree.refit()
 
 
 @lru_cache(maxsize=None)
@@ -341,18 +352,22 @@ class _BoxTree:
 
     Args:
         lower, upper: The boxes [m], [M, 3] (kept as float32 buffers; ``refit`` rereads them).
+        build: Build the tree now (else on the first ``refit``, once the buffers are filled).
     """
 
-    def __init__(self, lower: torch.Tensor, upper: torch.Tensor):
+    def __init__(self, lower: torch.Tensor, upper: torch.Tensor, *, build: bool = True):
         self.lower = lower.to(torch.float32).contiguous()
         self.upper = upper.to(torch.float32).contiguous()
         self.lower_array = wp.from_torch(self.lower, dtype=wp.vec3)
         self.upper_array = wp.from_torch(self.upper, dtype=wp.vec3)
-        self.bvh = wp.Bvh(self.lower_array, self.upper_array)
+        self.bvh: wp.Bvh | None = wp.Bvh(self.lower_array, self.upper_array) if build else None
 
     def refit(self) -> None:
-        """Refit the tree to the current contents of its buffers."""
-        self.bvh.refit()
+        """Refit the tree to the current contents of its buffers (build it on the first call)."""
+        if self.bvh is None:
+            self.bvh = wp.Bvh(self.lower_array, self.upper_array)
+        else:
+            self.bvh.refit()
 
 
 class BroadPhase:
@@ -364,14 +379,10 @@ class BroadPhase:
 
     def __init__(self, primitives: PrimitiveSet):
         self.primitives = primitives
-        self._trees: dict[str, _BoxTree] = {}
         self._last_found: dict[tuple[str, bool, float], int] = {}
-        self._element_indices = {
-            "faces": primitives.faces.to(torch.int32).contiguous(),
-            "edges": primitives.edges.to(torch.int32).contiguous(),
-        }
-        self._faces = wp.from_torch(self._element_indices["faces"], dtype=wp.int32)
-        self._edges = wp.from_torch(self._element_indices["edges"], dtype=wp.int32)
+        self._faces = ElementBoxes(primitives.faces.to(torch.int32).contiguous())
+        self._edges = ElementBoxes(primitives.edges.to(torch.int32).contiguous())
+        self._vertices: ElementBoxes | None = None  # all vertices, cloth then obstacle: made on the first call
 
     def candidate_pairs(self, x0: torch.Tensor, x1: torch.Tensor, thickness: float) -> tuple[torch.Tensor, torch.Tensor]:
         """Candidate pairs whose swept, inflated boxes overlap.
@@ -435,7 +446,8 @@ class BroadPhase:
         low, high = (b.to(torch.float32).contiguous() for b in swept_boxes(x, x, p.edges, margin))
         pairs = _run_query(
             _kernels()[3], face_tree.bvh, None, wp.from_torch(low, dtype=wp.vec3), wp.from_torch(high, dtype=wp.vec3),
-            self._edges, [self._faces], p.cloth_vertex_count, 4 * p.edges.shape[0], x.device,
+            self._edges.elements_array, [self._faces.elements_array], p.cloth_vertex_count, 4 * p.edges.shape[0],
+            x.device,
         )
         return pairs
 
@@ -450,14 +462,14 @@ class BroadPhase:
         device = x0.device
         extent = float(torch.cat([x0, x1_boxes]).abs().max()) if x0.numel() else 1.0
         margin = _ROUNDING_MARGIN * max(extent, 1.0) + thickness
-        if "vertices" not in self._element_indices:
-            self._element_indices["vertices"] = torch.arange(x0.shape[0], dtype=torch.int32, device=device)[:, None]
-        faces, face_boxes = self._fit("faces", x0, x1, x1_boxes, margin)
-        edges, edge_boxes = self._fit("edges", x0, x1, x1_boxes, margin)
-        vertices, vertex_boxes = self._fit("vertices", x0, x1, x1_boxes, margin)
-        x_args = [wp.from_torch(x0, dtype=wp.vec3d), wp.from_torch(x1, dtype=wp.vec3d)]
-        vf_filter = [*x_args, vertex_boxes, face_boxes, float(thickness), int(prefilter)]
-        ee_filter = [*x_args, edge_boxes, float(thickness), int(prefilter)]
+        if self._vertices is None:
+            self._vertices = ElementBoxes(torch.arange(x0.shape[0], dtype=torch.int32, device=device)[:, None])
+        faces, edges, vertices = self._faces, self._edges, self._vertices
+        x_args = [_vec3d(x0), _vec3d(x1)]
+        for elements in (faces, edges, vertices):
+            elements.fit(*x_args, _vec3d(x1_boxes), margin)
+        vf_filter = [*x_args, vertices.end_boxes, faces.end_boxes, float(thickness), int(prefilter)]
+        ee_filter = [*x_args, edges.end_boxes, float(thickness), int(prefilter)]
         edge_count = p.edges.shape[0]
         if moved is None:
             vertex_queries = torch.arange(x0.shape[0], dtype=torch.int32, device=device)
@@ -467,52 +479,50 @@ class BroadPhase:
             vertex_queries = _indices(moved)
             edge_queried = moved[p.edges.long()].any(1)
         purpose = (prefilter, float(thickness))
-        vertex_face = self._query(
-            by_vertex, purpose, faces.bvh, vertex_queries, vertices, self._faces, vf_filter, p.cloth_vertex_count,
-        )
+        vertex_face = self._query(by_vertex, purpose, faces, vertex_queries, vertices, faces, vf_filter, p.cloth_vertex_count)
         if moved is not None:
             face_queries = _indices(moved[p.faces.long()].any(1))
+            skip_vertex = wp.from_torch(moved.to(torch.int32), return_ctype=True)
             from_faces = self._query(
-                by_face, purpose, vertices.bvh, face_queries, faces, self._faces,
-                [wp.from_torch(moved.to(torch.int32)), *vf_filter], p.cloth_vertex_count,
+                by_face, purpose, vertices, face_queries, faces, faces, [skip_vertex, *vf_filter], p.cloth_vertex_count,
             )
             vertex_face = torch.cat([vertex_face, from_faces])
+        queried = wp.from_torch(edge_queried.to(torch.int32), return_ctype=True)
         edge_edge = self._query(
-            by_edge, purpose, edges.bvh, _indices(edge_queried), edges, self._edges,
-            [wp.from_torch(edge_queried.to(torch.int32)), *ee_filter], p.cloth_edge_count,
+            by_edge, purpose, edges, _indices(edge_queried), edges, edges, [queried, *ee_filter], p.cloth_edge_count,
         )
         return vertex_face, edge_edge
 
     def _query(
-        self, kernel, purpose: tuple[bool, float], bvh: wp.Bvh, queries: torch.Tensor, boxes: "_BoxTree",
-        elements: wp.array, extra: list, limit: int,
+        self, kernel, purpose: tuple[bool, float], tree_elements: ElementBoxes, queries: torch.Tensor,
+        query_elements: ElementBoxes, elements: ElementBoxes, extra: list, limit: int,
     ) -> torch.Tensor:
-        """``_run_query`` with the query boxes of ``boxes`` and a first output capacity from what
-        the same kernel found on its last call for the same ``purpose`` (prefilter on or off,
-        thickness), so it rarely has to run twice."""
+        """``_run_query`` on the tree of ``tree_elements`` with the tree boxes of
+        ``query_elements`` and the vertex indices of ``elements``, and a first output capacity
+        from what the same kernel found on its last call for the same ``purpose`` (prefilter on
+        or off, thickness), so it rarely has to run twice."""
         key = (kernel.key, *purpose)
         expected = (1 if purpose[0] else 4) * queries.shape[0]
         hint = max(expected, _CAPACITY_GROWTH * self._last_found.get(key, 0))
+        boxes = query_elements.tree
         pairs = _run_query(
-            kernel, bvh, queries, boxes.lower_array, boxes.upper_array, elements, extra, limit, hint, queries.device,
+            kernel, tree_elements.tree.bvh, queries, boxes.lower_array, boxes.upper_array, elements.elements_array,
+            extra, limit, hint, queries.device,
         )
         self._last_found[key] = pairs.shape[0]
         return pairs
 
-    def _fit(
-        self, name: str, x0: torch.Tensor, x1: torch.Tensor, x1_boxes: torch.Tensor, margin: float,
-    ) -> tuple[_BoxTree, EndBoxes]:
-        """The tree of the ``name`` elements ("faces", "edges", "vertices") over their boxes
-        swept ``x0 → x1_boxes`` (built on the first call, refitted after), and their end boxes
-        of the motion ``x0 → x1``."""
-        tree = self._trees.get(name)
-        buffers = (None, None) if tree is None else (tree.lower, tree.upper)
-        boxes, lower, upper = element_boxes(x0, x1, x1_boxes, self._element_indices[name], margin, *buffers)
-        if tree is None:
-            tree = self._trees[name] = _BoxTree(lower, upper)
-        else:
-            tree.refit()
-        return tree, boxes
+
+def _vec3d(positions: torch.Tensor) -> Any:
+    """A Warp vec3d view of float64 [N, 3] contiguous positions (a bare descriptor, which keeps
+    the tensor alive: cheaper to make than a ``wp.array``)."""
+    return wp.from_torch(positions, dtype=wp.vec3d, return_ctype=True)
+
+
+@lru_cache(maxsize=None)
+def _warp_device(device: torch.device) -> Any:
+    """The Warp device of a torch device (looked up once)."""
+    return wp.device_from_torch(device)
 
 
 def _indices(mask: torch.Tensor) -> torch.Tensor:
@@ -572,8 +582,8 @@ def _run_query_chunk(
         wp.launch(
             kernel, dim=dim,
             inputs=[bvh.id, *index, query_lower, query_upper, elements, *extra, limit, capacity],
-            outputs=[wp.from_torch(count), wp.from_torch(pairs, dtype=wp.int32)],
-            device=wp.device_from_torch(device),
+            outputs=[wp.from_torch(count, return_ctype=True), wp.from_torch(pairs, dtype=wp.int32, return_ctype=True)],
+            device=_warp_device(device),
         )
         found = int(count.item())
         if found <= capacity:

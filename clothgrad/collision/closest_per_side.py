@@ -178,14 +178,14 @@ def _cached_normals(cached: torch.Tensor, adjacency: PrimitiveAdjacency) -> tupl
     faces = adjacency.faces
     corners = cached[faces]  # [F, 3, 3]
     face_normal = _normalize(torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]))
-    cloth = faces[: adjacency.face_count]
-    vertex_sum = cached.new_zeros(adjacency.vertex_count, 3)
-    for k in range(3):
-        node = cloth[:, k]
-        e1 = cached[cloth[:, (k + 1) % 3]] - cached[node]
-        e2 = cached[cloth[:, (k + 2) % 3]] - cached[node]
-        scale = 2 * (e1 * e1).sum(1) * (e2 * e2).sum(1)
-        vertex_sum.index_add_(0, node, torch.linalg.cross(e1, e2) / scale[:, None])
+    # all three corners of every cloth face at once, corner-major (corner 0 of every face, then
+    # corner 1, then 2: the order of the sums into each vertex)
+    cloth = faces[: adjacency.face_count].T
+    node = cached[cloth]  # [3, F, 3]
+    e1, e2 = node[[1, 2, 0]] - node, node[[2, 0, 1]] - node
+    scale = 2 * (e1 * e1).sum(2) * (e2 * e2).sum(2)
+    contribution = torch.linalg.cross(e1, e2) / scale[:, :, None]
+    vertex_sum = cached.new_zeros(adjacency.vertex_count, 3).index_add_(0, cloth.reshape(-1), contribution.reshape(-1, 3))
     return face_normal, _normalize(vertex_sum)
 
 

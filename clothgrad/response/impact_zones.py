@@ -257,6 +257,8 @@ def _needing_constraints(
     ``initial_intersections="warn"`` keeps its crossings). With ``independent_impacts`` only a
     vertex-disjoint subset of the two is returned (and recorded as seen).
     """
+    if detected.count == 0:  # most passes of most steps: nothing to sort out
+        return detected, detected
     detected = detected.select(~_touching_at_start(detected, start))
     keys = detected.keys()
     fresh = torch.tensor([key not in seen for key in keys], dtype=torch.bool, device=detected.vertices.device)

@@ -7,7 +7,8 @@ solves the adjoint system (``Aᵀ = A``). The symbolic analysis (fill-reducing o
 depends only on the pattern: it is done once per pattern and reused by every step; the pattern
 of steps with contacts (grown by the blocks between the vertices of cloth–cloth pairs) is kept
 from step to step and grows only when contacts reach new blocks (``solver.patterns``), so it is
-analysed again only then.
+analysed again only then; a rollout that meets a pattern of an earlier one gets the same object
+(``PatternCache``), and with it that pattern's analysis and idle factors.
 A matrix that is not symmetric (to rounding) or not positive definite is factorized by SciPy's
 SuperLU instead, and the step's ``SolveReport`` says so and why.
 
@@ -43,16 +44,17 @@ _SYMMETRY_TOLERANCE = 1e-12
 are symmetric to the last bit or to ~1e-25; a user's non-symmetric force model is not)."""
 
 _POOL_BYTES = 128 * 2**20
-"""Memory budget [bytes] of the idle numeric factors kept for reuse per analysis (see ``_Analysis``)."""
+"""Memory budget [bytes] of the idle numeric factors a solver keeps for reuse, over all its
+analyses (see ``_Analysis``)."""
 
 _FILL_ESTIMATE = 8.0
 """Assumed ratio of nonzeros in the Cholesky factor to nonzeros in the lower triangle of A (about
 8.4 on the 64 × 64 sheet, 3.6 on the wind mesh), for sizing the pool without reading a factor."""
 
 _REPORTS_KEPT = 8
-_ANALYSES_KEPT = 3
-"""Analyses kept per solver (most recently used): the static pattern, the contact pattern, and
-one more for a step that alternates between them."""
+_ANALYSES_KEPT = 9
+"""Analyses kept per solver (most recently used): the static pattern and the contact patterns
+a simulator's ``PatternCache`` keeps (``solver.patterns._PATTERNS_KEPT``)."""
 
 
 @dataclass
@@ -116,6 +118,7 @@ class LinearSolver:
             raise ValueError(f"method must be 'auto' or 'lu', got {method!r}")
         self.method = method
         self._analyses: dict[int, _Analysis] = {}
+        self._idle = _IdleBudget(_POOL_BYTES)
         self.last_report: SolveReport | None = None
         self.reports: collections.deque[SolveReport] = collections.deque(maxlen=_REPORTS_KEPT)
 
@@ -185,13 +188,24 @@ class LinearSolver:
             self._analyses[key] = self._analyses.pop(key)  # most recently used last
             return analysis
         clock = time.perf_counter()
-        analysis = _Analysis(pattern)
+        analysis = _Analysis(pattern, self._idle)
         self._analyses[key] = analysis
         while len(self._analyses) > _ANALYSES_KEPT:
-            self._analyses.pop(next(iter(self._analyses)))
+            self._analyses.pop(next(iter(self._analyses))).close()
         report.analysed = True
         report.analysis_seconds = time.perf_counter() - clock
         return analysis
+
+
+class _IdleBudget:
+    """The bytes that idle factors may still take, shared by the analyses of one solver.
+
+    Args:
+        limit: The budget [bytes].
+    """
+
+    def __init__(self, limit: int):
+        self.left = limit
 
 
 class _Analysis:
@@ -199,15 +213,16 @@ class _Analysis:
 
     CHOLMOD factorizes numerically into the object of the symbolic analysis, so every
     factorization that must live on (for its adjoint solve in backward) needs its own copy; the
-    copies of finished factorizations return to a pool (up to ``_POOL_BYTES``), so a rollout
-    recorded for backward analyses once per pattern too, and a rollout without gradients keeps
-    reusing one factor.
+    copies of finished factorizations return to a pool (while the solver's ``_IdleBudget``
+    lasts), so a rollout recorded for backward analyses once per pattern and step the first
+    time, and a rollout without gradients keeps reusing one factor.
 
     Args:
         pattern: The analysed pattern.
+        idle: The solver's budget for idle factors.
     """
 
-    def __init__(self, pattern: BlockPattern):
+    def __init__(self, pattern: BlockPattern, idle: _IdleBudget):
         vertex_count = pattern.vertex_count
         self.pattern = pattern
         keys = block_keys(pattern)
@@ -230,18 +245,30 @@ class _Analysis:
         self.lower_order = (9 * block + 3 * i + j)[order]
         self.upper_order = (9 * mirror_block + 3 * j + i)[order]
         self._free: list = []
-        self._pool_limit = max(1, int(_POOL_BYTES // (8.0 * _FILL_ESTIMATE * order.size)))
+        self._idle = idle
+        self._factor_bytes = int(8.0 * _FILL_ESTIMATE * order.size)
+        self._closed = False
 
     def lease(self, lower_values: np.ndarray):
         """Load the values of the lower triangle (in ``lower_order``) into the matrix and hand
         out an idle factor object for it (``None``: none is idle, ``cholesky.analyse`` makes one)."""
         self.cholesky.load(lower_values)
-        return self._free.pop() if self._free else None
+        if not self._free:
+            return None
+        self._idle.left += self._factor_bytes
+        return self._free.pop()
 
     def release(self, factor) -> None:
         """Return a factor object that no factorization uses any more."""
-        if len(self._free) < self._pool_limit:
+        if not self._closed and (self._idle.left >= self._factor_bytes or not self._free):
+            self._idle.left -= self._factor_bytes
             self._free.append(factor)
+
+    def close(self) -> None:
+        """Drop the idle factors (the solver no longer keeps this analysis)."""
+        self._idle.left += self._factor_bytes * len(self._free)
+        self._free.clear()
+        self._closed = True
 
 
 def _lu(pattern: BlockPattern, blocks: np.ndarray, reason: str) -> Factorization:

@@ -7,7 +7,9 @@ kept and only grows: the same ``BlockPattern`` object (and with it the Cholesky 
 pattern; when the pattern holds more than ``_GROWTH_LIMIT`` times the blocks a growing step
 needs, it starts again from the static pattern plus that step's blocks (the fill-in of a
 pattern of old contacts would cost every later factorization). Blocks a step does not use are
-zeros of its matrix.
+zeros of its matrix. Every rollout starts again from the static pattern; the patterns it meets
+that an earlier rollout met come from the simulator's ``PatternCache`` (same object, same
+analysis, same bits).
 
 Measured on the crumpled 64 × 64 pyramid (100k proximity pairs, 1.8M pair blocks falling onto
 92k distinct blocks): looking the blocks up in the kept pattern replaces sorting them each step.
@@ -19,13 +21,21 @@ import numpy as np
 import torch
 
 from clothgrad.model import BlockPattern
-from clothgrad.solver.blocks import Scatter
 
 _GROWTH_LIMIT = 1.5
+_PATTERNS_KEPT = 8
+"""Patterns a ``PatternCache`` keeps (most recently used): a wind rollout of 50 steps meets ~5."""
 
 
-class GrowingPattern:
-    """The static pattern grown by contact blocks (see the module docstring).
+class PatternCache:
+    """The patterns met so far (the static pattern plus contact blocks), by their block keys.
+
+    A ``GrowingPattern`` starts again from the static pattern on every rollout, so that a
+    rollout's bits do not depend on earlier ones; a rollout that meets the block set of an
+    earlier one gets the same ``BlockPattern`` object from here, and with it the Cholesky
+    analysis and the idle factors that ``solver.linear`` keeps per pattern object (a new object
+    is analysed again: ~0.8 ms a step on the 289-vertex wind mesh, as much as its numeric
+    factorization).
 
     Args:
         static: The static block pattern (faces, hinges, diagonal).
@@ -33,8 +43,38 @@ class GrowingPattern:
 
     def __init__(self, static: BlockPattern):
         self.static = static
-        self._static_keys = block_keys(static)
-        self._use(self._static_keys)
+        self.static_keys = block_keys(static)
+        self._known: dict[bytes, tuple[BlockPattern, torch.Tensor]] = {}
+
+    def get(self, keys: np.ndarray) -> tuple[BlockPattern, torch.Tensor]:
+        """The pattern of the sorted block keys ``keys`` (``row · V + col``, int64 [B], a
+        superset of the static ones) and the index in it of every static block [B_static]."""
+        name = keys.tobytes()
+        known = self._known.pop(name, None)
+        if known is None:
+            vertex_count = self.static.vertex_count
+            pattern, _ = BlockPattern.from_pairs(keys // vertex_count, keys % vertex_count, vertex_count)
+            known = pattern, torch.as_tensor(np.searchsorted(keys, self.static_keys))
+        self._known[name] = known  # most recently used last
+        while len(self._known) > _PATTERNS_KEPT:
+            self._known.pop(next(iter(self._known)))
+        return known
+
+
+class GrowingPattern:
+    """The static pattern grown by contact blocks (see the module docstring).
+
+    Args:
+        static: The static block pattern (faces, hinges, diagonal).
+        cache: The patterns met before, shared by the rollouts of a simulator (``None``: a
+            cache of this one's own).
+    """
+
+    def __init__(self, static: BlockPattern, cache: PatternCache | None = None):
+        if cache is not None and cache.static is not static:
+            raise ValueError("the pattern cache belongs to another static pattern")
+        self._cache = PatternCache(static) if cache is None else cache
+        self._use(self._cache.static_keys)
 
     def locate(self, keys: torch.Tensor) -> tuple[BlockPattern, torch.Tensor, torch.Tensor]:
         """The pattern for a step whose contacts add the blocks ``keys`` (``row · V + col``, int64 [N],
@@ -49,24 +89,15 @@ class GrowingPattern:
         if np.any(missing):
             step_keys = np.unique(host)
             grown = np.union1d(self._keys, step_keys)
-            needed = np.union1d(self._static_keys, step_keys)
+            needed = np.union1d(self._cache.static_keys, step_keys)
             self._use(grown if grown.size <= _GROWTH_LIMIT * needed.size else needed)
             position = np.searchsorted(self._keys, host)
         device = keys.device
         return self.pattern, self._static_index.to(device), torch.as_tensor(position, device=device)
 
-    def row_scatter(self, device: torch.device) -> Scatter:
-        """Sums over the block rows of the current pattern (for its mat-vecs), on ``device``."""
-        if device not in self._row_scatters:
-            self._row_scatters[device] = Scatter(self.pattern.rows.to(device), self.static.vertex_count)
-        return self._row_scatters[device]
-
     def _use(self, keys: np.ndarray) -> None:
-        vertex_count = self.static.vertex_count
         self._keys = keys
-        self.pattern, _ = BlockPattern.from_pairs(keys // vertex_count, keys % vertex_count, vertex_count)
-        self._static_index = torch.as_tensor(np.searchsorted(keys, self._static_keys))
-        self._row_scatters: dict[torch.device, Scatter] = {}
+        self.pattern, self._static_index = self._cache.get(keys)
 
 
 def block_keys(pattern: BlockPattern) -> np.ndarray:

@@ -8,8 +8,9 @@ import itertools
 import numpy as np
 import pytest
 import torch
+import warp as wp
 
-from clothgrad.collision.broadphase import _TIME_SLABS, BroadPhase, PrimitiveSet, element_boxes, swept_boxes
+from clothgrad.collision.broadphase import _TIME_SLABS, BroadPhase, ElementBoxes, PrimitiveSet, swept_boxes
 from clothgrad.collision.ccd import ccd_edge_edge_detailed, ccd_may_hit, ccd_vertex_face_detailed
 from clothgrad.collision.detect import ImpactDetector
 from clothgrad.collision.proximity import edge_edge as edge_edge_distance
@@ -158,16 +159,18 @@ def test_impact_candidates_contain_every_ccd_hit(seed):
 
 
 def test_element_boxes_are_the_boxes_of_the_interpolated_positions():
-    """element_boxes gives each face's box at the slab ends (exactly the positions at t = 0 and
+    """ElementBoxes.fit gives each face's box at the slab ends (exactly the positions at t = 0 and
     1) and its largest absolute coordinate over both ends, and its tree box: the swept box to
     the other end positions, inflated, rounded to float32."""
     primitives, x0, x1 = scene(6)
     faces = primitives.faces.long()
     x1_boxes = x1 - 0.01
-    boxes, tree_lower, tree_upper = element_boxes(x0, x1, x1_boxes, primitives.faces.to(torch.int32).contiguous(), 1e-3)
+    boxes = ElementBoxes(primitives.faces.to(torch.int32).contiguous())
+    boxes.fit(*(wp.from_torch(x, dtype=wp.vec3d) for x in (x0, x1, x1_boxes)), 1e-3)
+    tree_lower, tree_upper = boxes.tree.lower, boxes.tree.upper
     swept_lower, swept_upper = swept_boxes(x0, x1_boxes, faces, 1e-3)
     assert torch.equal(tree_lower, swept_lower.to(torch.float32)) and torch.equal(tree_upper, swept_upper.to(torch.float32))
-    lower, upper, scale = (torch.as_tensor(a.numpy()) for a in (boxes.lower, boxes.upper, boxes.scale))
+    lower, upper, scale = boxes.slab_lower, boxes.slab_upper, boxes.scale
     for slab_end in range(_TIME_SLABS + 1):
         t = slab_end / _TIME_SLABS
         corners = ((1 - t) * x0 + t * x1)[faces]

@@ -11,7 +11,8 @@ import torch
 from clothgrad.model import BlockPattern
 from clothgrad.solver.blocks import Scatter, block_matvec
 from clothgrad.solver.linear import LinearSolver, block_solve
-from clothgrad.solver.patterns import GrowingPattern
+from clothgrad.solver import linear, patterns
+from clothgrad.solver.patterns import GrowingPattern, PatternCache
 
 F64 = torch.float64
 
@@ -166,6 +167,53 @@ def test_contact_pattern_grows_only_for_new_blocks():
     assert patterns.locate(torch.tensor(off_diagonal[:30]))[0].block_count == static.block_count + 2 + 30
     restarted = patterns.locate(torch.tensor(off_diagonal[30:40]))[0]
     assert restarted.block_count == static.block_count + 10
+
+
+def test_growing_patterns_sharing_a_cache_meet_the_same_pattern_objects():
+    """Two GrowingPatterns on one PatternCache (two rollouts of a simulator) get the same
+    pattern object for the same blocks, each starting from the static pattern; without the
+    cache, or once the cache has dropped it (least recently used), a new object."""
+    static = chain_pattern(12)
+    n = 12
+    cache = PatternCache(static)
+    first, second = GrowingPattern(static, cache), GrowingPattern(static, cache)
+    pair = torch.tensor([0 * n + 5, 5 * n + 0])
+    grown = first.locate(pair)[0]
+    assert second.locate(pair)[0] is grown
+    assert GrowingPattern(static).locate(pair)[0] is not grown
+    for k in range(patterns._PATTERNS_KEPT):
+        GrowingPattern(static, cache).locate(torch.tensor([(k + 2) * n + (k + 6) % n, ((k + 6) % n) * n + k + 2]))
+    assert GrowingPattern(static, cache).locate(pair)[0] is not grown
+    with pytest.raises(ValueError, match="another static pattern"):
+        GrowingPattern(chain_pattern(12), cache)
+
+
+def test_idle_factors_share_one_budget_over_the_analyses(monkeypatch):
+    """The idle factors of all analyses of a solver stay within one memory budget (at least
+    one per analysis), and an analysis the solver drops gives its budget back."""
+    pattern_a, pattern_b = chain_pattern(6), chain_pattern(6, extra=[(0, 3)])
+    probe = LinearSolver()
+    block_solve(random_spd_blocks(pattern_a), torch.ones(6, 3, dtype=F64), pattern_a, probe)
+    factor_bytes = next(iter(probe._analyses.values()))._factor_bytes
+    monkeypatch.setattr(linear, "_POOL_BYTES", 3 * factor_bytes)
+    solver = LinearSolver()
+    rhs = torch.ones(6, 3, dtype=F64)
+    for pattern in (pattern_a, pattern_b):
+        blocks = random_spd_blocks(pattern).requires_grad_(True)
+        zs = [block_solve(blocks, rhs, pattern, solver) for _ in range(3)]
+        torch.stack(zs).sum().backward()
+        del zs
+        gc.collect()
+    analyses = list(solver._analyses.values())
+    assert [len(a._free) for a in analyses] == [3, 1]
+    assert solver._idle.left == -analyses[1]._factor_bytes
+    monkeypatch.setattr(linear, "_ANALYSES_KEPT", 1)
+    pattern_c = chain_pattern(6, extra=[(1, 4)])
+    block_solve(random_spd_blocks(pattern_c), rhs, pattern_c, solver)
+    gc.collect()
+    (kept,) = solver._analyses.values()
+    assert all(not a._free for a in analyses)
+    assert solver._idle.left == 3 * factor_bytes - kept._factor_bytes * len(kept._free)
 
 
 def test_factorizations_are_released_after_backward():
