@@ -97,7 +97,12 @@ class Simulator:
         self._patterns = PatternCache(self.model.pattern)
         self._contact_pattern = GrowingPattern(self.model.pattern, self._patterns)
         self.collisions_enabled = "collision" not in scene.disable
-        self._detector = ImpactDetector(self.model.primitives) if self.collisions_enabled else None
+        self._detector = None
+        if self.collisions_enabled:
+            # the next step's proximity pairs come out of this step's impact search when the
+            # response moves nothing (ImpactDetector)
+            proximity = None if "proximity" in scene.disable else scene.magic.repulsion_thickness
+            self._detector = ImpactDetector(self.model.primitives, proximity_thickness=proximity)
         self._response = ResponseSettings(
             thickness=scene.magic.projection_thickness,
             backward=collision_backward,

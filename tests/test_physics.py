@@ -142,6 +142,34 @@ def test_a_recorded_rollout_meeting_the_patterns_of_an_earlier_one_analyses_noth
     assert torch.equal(results[0][0], results[1][0]) and torch.equal(results[0][1], results[1][1])
 
 
+@pytest.mark.parametrize("dialect", ["diffsim", "arcsim"])
+def test_proximity_pairs_taken_from_the_last_impact_search_give_the_same_bits(dialect, monkeypatch):
+    """The wind scene with self-contact: steps whose proximity pairs come out of the previous
+    step's impact search (the response moved nothing) give the trajectory and gradient of a
+    simulator whose every step runs its own proximity broad phase."""
+    from clothgrad.collision.broadphase import BroadPhase
+
+    calls = []
+    own = BroadPhase.close_candidates
+    monkeypatch.setattr(BroadPhase, "close_candidates", lambda self, *a: calls.append(1) or own(self, *a))
+    scene = cg.load_scene("wind", material="tango-red-jet-set", dialect=dialect)
+    results = []
+    for collected in (True, False):
+        sim = cg.Simulator(scene)
+        if not collected:
+            sim._detector.proximity_thickness = None
+        calls.clear()
+        params = sim.default_params()
+        params.density.requires_grad_(True)
+        xs = sim.rollout(40, params=params)
+        (grad,) = torch.autograd.grad(xs[-1].square().sum(), params.density)
+        results.append((xs.detach(), grad, len(calls), sum(sim.stats()["proximity_pairs"])))
+    (xs, grad, own_searches, pairs), (xs_own, grad_own, every_step, pairs_own) = results
+    assert pairs > 0 and pairs == pairs_own
+    assert every_step == 40 and 0 < own_searches < every_step
+    assert torch.equal(xs, xs_own) and torch.equal(grad, grad_own)
+
+
 def test_blow_up_raises_with_the_step_number():
     """A runaway simulation raises SimulationError naming the step, never returns NaN silently."""
     sim = cg.Simulator(hanging_sheet(3), max_speed=50.0)

@@ -103,19 +103,67 @@ def _kernels():
                 return False
         return True
 
+    @wp.func
+    def apart_at_end(a: EndBoxes, i: int, b: EndBoxes, j: int, thickness: wp.float64):
+        # True if at the end of the step (t = 1) a coordinate axis separates box i of a from box
+        # j of b by more than may_hit's limit: apart_in_every_slab of the motionless step at the
+        # end positions, with A over both ends of the step (a larger limit, still conservative)
+        limit = thickness + prefilter_rtol * wp.max(a.scale[i], b.scale[j])
+        for axis in range(3):
+            if a.lower[i, _TIME_SLABS][axis] - b.upper[j, _TIME_SLABS][axis] > limit:
+                return True
+            if b.lower[j, _TIME_SLABS][axis] - a.upper[i, _TIME_SLABS][axis] > limit:
+                return True
+        return False
+
+    @wp.func
+    def record(
+        output: int, first: int, second: int, capacity: int, count: wp.array(dtype=wp.int32),
+        pairs: wp.array2d(dtype=wp.int32),
+    ):
+        # appends (first, second) to output list ``output`` (its length is count[output])
+        slot = wp.atomic_add(count, output, 1)
+        if slot < capacity:
+            pairs[slot, 0] = first
+            pairs[slot, 1] = second
+
     # The pair kernels run one thread per query element ``queries[tid]``, walk the tree of the
     # other elements and, when ``prefilter`` is 1, keep only the pairs that pass the CCD's
-    # conservative prefilter on the float64 positions ``x0``, ``x1``.
+    # conservative prefilter on the float64 positions ``x0``, ``x1``. The vertex and edge
+    # queries also collect, when ``close_thickness >= 0``, a second list: the pairs that pass
+    # the prefilter of the motionless step at the end positions ``x1`` with that thickness
+    # (``close_candidates(x1, close_thickness)``, given tree boxes inflated by it).
+
+    @wp.func
+    def vertex_face_may_hit(
+        vertex: int, face: int, a: int, b: int, c: int, x0: wp.array(dtype=wp.vec3d),
+        x1: wp.array(dtype=wp.vec3d), vertex_boxes: EndBoxes, face_boxes: EndBoxes, thickness: wp.float64,
+    ):
+        if apart_in_every_slab(vertex_boxes, vertex, face_boxes, face, thickness):
+            return False
+        start = wp.matrix_from_rows(x0[vertex], x0[a], x0[b], x0[c])
+        end = wp.matrix_from_rows(x1[vertex], x1[a], x1[b], x1[c])
+        return may_hit(VERTEX_FACE, start, end, thickness)
+
+    @wp.func
+    def vertex_face_close_at_end(
+        vertex: int, face: int, a: int, b: int, c: int, x1: wp.array(dtype=wp.vec3d), vertex_boxes: EndBoxes,
+        face_boxes: EndBoxes, thickness: wp.float64,
+    ):
+        if apart_at_end(vertex_boxes, vertex, face_boxes, face, thickness):
+            return False
+        end = wp.matrix_from_rows(x1[vertex], x1[a], x1[b], x1[c])
+        return may_hit(VERTEX_FACE, end, end, thickness)
 
     @wp.func
     def keep_vertex_face(
         vertex: int, face: int, faces: wp.array2d(dtype=wp.int32), x0: wp.array(dtype=wp.vec3d),
         x1: wp.array(dtype=wp.vec3d), vertex_boxes: EndBoxes, face_boxes: EndBoxes, thickness: wp.float64,
-        prefilter: int, cloth_vertex_count: int, capacity: int, count: wp.array(dtype=wp.int32),
-        pairs: wp.array2d(dtype=wp.int32),
+        prefilter: int, cloth_vertex_count: int, close_thickness: wp.float64, capacity: int, close_capacity: int,
+        count: wp.array(dtype=wp.int32), pairs: wp.array2d(dtype=wp.int32), close_pairs: wp.array2d(dtype=wp.int32),
     ):
         # records (vertex, face) unless they share a vertex, both are on obstacles, or the
-        # prefilter proves they never come within the thickness
+        # prefilter proves they never come within the thickness (and the same for the close list)
         a = faces[face, 0]
         b = faces[face, 1]
         c = faces[face, 2]
@@ -123,25 +171,19 @@ def _kernels():
             return
         if vertex >= cloth_vertex_count and a >= cloth_vertex_count:
             return
-        if prefilter == 1:
-            if apart_in_every_slab(vertex_boxes, vertex, face_boxes, face, thickness):
-                return
-            start = wp.matrix_from_rows(x0[vertex], x0[a], x0[b], x0[c])
-            end = wp.matrix_from_rows(x1[vertex], x1[a], x1[b], x1[c])
-            if not may_hit(VERTEX_FACE, start, end, thickness):
-                return
-        slot = wp.atomic_add(count, 0, 1)
-        if slot < capacity:
-            pairs[slot, 0] = vertex
-            pairs[slot, 1] = face
+        if prefilter == 0 or vertex_face_may_hit(vertex, face, a, b, c, x0, x1, vertex_boxes, face_boxes, thickness):
+            record(0, vertex, face, capacity, count, pairs)
+        if close_thickness >= wp.float64(0.0):
+            if vertex_face_close_at_end(vertex, face, a, b, c, x1, vertex_boxes, face_boxes, close_thickness):
+                record(1, vertex, face, close_capacity, count, close_pairs)
 
     @wp.kernel(module="unique", enable_backward=False)
     def vertex_face_by_vertex(
         bvh: wp.uint64, queries: wp.array(dtype=wp.int32), lowers: wp.array(dtype=wp.vec3),
         uppers: wp.array(dtype=wp.vec3), faces: wp.array2d(dtype=wp.int32), x0: wp.array(dtype=wp.vec3d),
         x1: wp.array(dtype=wp.vec3d), vertex_boxes: EndBoxes, face_boxes: EndBoxes, thickness: wp.float64,
-        prefilter: int, cloth_vertex_count: int, capacity: int, count: wp.array(dtype=wp.int32),
-        pairs: wp.array2d(dtype=wp.int32),
+        prefilter: int, close_thickness: wp.float64, cloth_vertex_count: int, capacity: int, close_capacity: int,
+        count: wp.array(dtype=wp.int32), pairs: wp.array2d(dtype=wp.int32), close_pairs: wp.array2d(dtype=wp.int32),
     ):
         vertex = queries[wp.tid()]
         query = wp.bvh_query_aabb(bvh, lowers[vertex], uppers[vertex])
@@ -149,7 +191,7 @@ def _kernels():
         while wp.bvh_query_next(query, face):
             keep_vertex_face(
                 vertex, face, faces, x0, x1, vertex_boxes, face_boxes, thickness, prefilter, cloth_vertex_count,
-                capacity, count, pairs,
+                close_thickness, capacity, close_capacity, count, pairs, close_pairs,
             )
 
     @wp.kernel(module="unique", enable_backward=False)
@@ -168,7 +210,7 @@ def _kernels():
             if skip_vertex[vertex] == 0:
                 keep_vertex_face(
                     vertex, face, faces, x0, x1, vertex_boxes, face_boxes, thickness, prefilter, cloth_vertex_count,
-                    capacity, count, pairs,
+                    wp.float64(-1.0), capacity, 0, count, pairs, pairs,
                 )
 
     @wp.kernel(module="unique", enable_backward=False)
@@ -176,8 +218,8 @@ def _kernels():
         bvh: wp.uint64, queries: wp.array(dtype=wp.int32), lowers: wp.array(dtype=wp.vec3),
         uppers: wp.array(dtype=wp.vec3), edges: wp.array2d(dtype=wp.int32), queried: wp.array(dtype=wp.int32),
         x0: wp.array(dtype=wp.vec3d), x1: wp.array(dtype=wp.vec3d), edge_boxes: EndBoxes, thickness: wp.float64,
-        prefilter: int, cloth_edge_count: int, capacity: int, count: wp.array(dtype=wp.int32),
-        pairs: wp.array2d(dtype=wp.int32),
+        prefilter: int, close_thickness: wp.float64, cloth_edge_count: int, capacity: int, close_capacity: int,
+        count: wp.array(dtype=wp.int32), pairs: wp.array2d(dtype=wp.int32), close_pairs: wp.array2d(dtype=wp.int32),
     ):
         # a pair of two queried edges is kept by the query of its lower index only
         edge = queries[wp.tid()]
@@ -194,17 +236,23 @@ def _kernels():
             b1 = edges[other, 1]
             if a0 == b0 or a0 == b1 or a1 == b0 or a1 == b1:
                 continue
+            first = wp.min(edge, other)
+            second = wp.max(edge, other)
+            keep = bool(True)
             if prefilter == 1:
                 if apart_in_every_slab(edge_boxes, edge, edge_boxes, other, thickness):
-                    continue
-                start = wp.matrix_from_rows(x0[a0], x0[a1], x0[b0], x0[b1])
-                end = wp.matrix_from_rows(x1[a0], x1[a1], x1[b0], x1[b1])
-                if not may_hit(EDGE_EDGE, start, end, thickness):
-                    continue
-            slot = wp.atomic_add(count, 0, 1)
-            if slot < capacity:
-                pairs[slot, 0] = wp.min(edge, other)
-                pairs[slot, 1] = wp.max(edge, other)
+                    keep = False
+                else:
+                    start = wp.matrix_from_rows(x0[a0], x0[a1], x0[b0], x0[b1])
+                    end = wp.matrix_from_rows(x1[a0], x1[a1], x1[b0], x1[b1])
+                    keep = may_hit(EDGE_EDGE, start, end, thickness)
+            if keep:
+                record(0, first, second, capacity, count, pairs)
+            if close_thickness >= wp.float64(0.0):
+                if not apart_at_end(edge_boxes, edge, edge_boxes, other, close_thickness):
+                    end = wp.matrix_from_rows(x1[a0], x1[a1], x1[b0], x1[b1])
+                    if may_hit(EDGE_EDGE, end, end, close_thickness):
+                        record(1, first, second, close_capacity, count, close_pairs)
 
     @wp.kernel(module="unique")
     def edge_face_candidates(
@@ -399,8 +447,9 @@ class BroadPhase:
         return self._pairs(x0, x1, x1, thickness, moved=None, prefilter=False)
 
     def impact_candidates(
-        self, x0: torch.Tensor, x1: torch.Tensor, thickness: float, *, moved: torch.Tensor | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        self, x0: torch.Tensor, x1: torch.Tensor, thickness: float, *, moved: torch.Tensor | None = None,
+        close_thickness: float | None = None,
+    ) -> tuple[torch.Tensor, ...]:
         """Pairs that may come within ``thickness`` during the straight-line motion ``x0 → x1``.
 
         A superset of the pairs for which the CCD reports an impact: the boxes are swept in the
@@ -411,16 +460,25 @@ class BroadPhase:
             x0, x1: Start and end positions of all (cloth then obstacle) vertices [m], [N, 3].
             thickness: Impact distance δ [m].
             moved: Optional bool mask [N]: only pairs with a vertex in it are returned.
+            close_thickness: With ``moved=None``: also return the close candidates at the end
+                positions, from the same traversal (the tree boxes are inflated by the larger of
+                the two thicknesses); ``None``: not.
 
         Returns:
             ``(vertex_face [P, 2], edge_edge [Q, 2])`` int64, as in ``candidate_pairs``, each
-            sorted by (first, second) primitive (the same order on every device).
+            sorted by (first, second) primitive (the same order on every device); with
+            ``close_thickness``, then the close candidates ``(vertex_face, edge_edge)`` at ``x1``:
+            a superset of the pairs closer than ``close_thickness`` there, which holds every pair
+            of ``close_candidates(x1, close_thickness)``, in the same (traversal) order.
         """
+        if close_thickness is not None and moved is not None:
+            raise ValueError("close candidates come only with a full pass (moved=None)")
         x0, x1 = x0.detach().double().contiguous(), x1.detach().double().contiguous()
         cloth = self.primitives.cloth_vertex_count
         shift = (x1[:cloth] - x0[:cloth]).mean(0) if cloth else x0.new_zeros(3)
-        vertex_face, edge_edge = self._pairs(x0, x1, x1 - shift, thickness, moved=moved, prefilter=True)
-        return _sorted_pairs(vertex_face), _sorted_pairs(edge_edge)
+        found = self._pairs(x0, x1, x1 - shift, thickness, moved=moved, prefilter=True, close_thickness=close_thickness)
+        impacts = (_sorted_pairs(found[0]), _sorted_pairs(found[1]))
+        return impacts if close_thickness is None else (*impacts, found[2], found[3])
 
     def close_candidates(self, x: torch.Tensor, thickness: float) -> tuple[torch.Tensor, torch.Tensor]:
         """The pairs of ``candidate_pairs(x, x, thickness)`` that may be closer than
@@ -444,30 +502,32 @@ class BroadPhase:
         margin = _ROUNDING_MARGIN * max(float(x.abs().max()) if x.numel() else 1.0, 1.0)
         face_tree = _BoxTree(*swept_boxes(x, x, p.faces, margin))
         low, high = (b.to(torch.float32).contiguous() for b in swept_boxes(x, x, p.edges, margin))
-        pairs = _run_query(
+        (pairs,) = _run_query(
             _kernels()[3], face_tree.bvh, None, wp.from_torch(low, dtype=wp.vec3), wp.from_torch(high, dtype=wp.vec3),
-            self._edges.elements_array, [self._faces.elements_array], p.cloth_vertex_count, 4 * p.edges.shape[0],
+            self._edges.elements_array, [self._faces.elements_array], p.cloth_vertex_count, [4 * p.edges.shape[0]],
             x.device,
         )
         return pairs
 
     def _pairs(
         self, x0: torch.Tensor, x1: torch.Tensor, x1_boxes: torch.Tensor, thickness: float, *,
-        moved: torch.Tensor | None, prefilter: bool,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        moved: torch.Tensor | None, prefilter: bool, close_thickness: float | None = None,
+    ) -> tuple[torch.Tensor, ...]:
         """Vertex–face and edge–edge pairs of boxes swept from ``x0`` to ``x1_boxes`` (float64
-        [N, 3] [m]); the prefilter, if on, tests the motion ``x0 → x1``."""
+        [N, 3] [m]); the prefilter, if on, tests the motion ``x0 → x1``; with ``close_thickness``
+        (and ``moved=None``) then the vertex–face and edge–edge close candidates at ``x1``."""
         by_vertex, by_face, by_edge, _ = _kernels()
         p = self.primitives
         device = x0.device
         extent = float(torch.cat([x0, x1_boxes]).abs().max()) if x0.numel() else 1.0
-        margin = _ROUNDING_MARGIN * max(extent, 1.0) + thickness
+        margin = _ROUNDING_MARGIN * max(extent, 1.0) + max(thickness, close_thickness or 0.0)
         if self._vertices is None:
             self._vertices = ElementBoxes(torch.arange(x0.shape[0], dtype=torch.int32, device=device)[:, None])
         faces, edges, vertices = self._faces, self._edges, self._vertices
         x_args = [_vec3d(x0), _vec3d(x1)]
         for elements in (faces, edges, vertices):
             elements.fit(*x_args, _vec3d(x1_boxes), margin)
+        close = -1.0 if close_thickness is None else float(close_thickness)
         vf_filter = [*x_args, vertices.end_boxes, faces.end_boxes, float(thickness), int(prefilter)]
         ee_filter = [*x_args, edges.end_boxes, float(thickness), int(prefilter)]
         edge_count = p.edges.shape[0]
@@ -478,39 +538,49 @@ class BroadPhase:
             moved = moved.to(device=device, dtype=torch.bool)
             vertex_queries = _indices(moved)
             edge_queried = moved[p.edges.long()].any(1)
-        purpose = (prefilter, float(thickness))
-        vertex_face = self._query(by_vertex, purpose, faces, vertex_queries, vertices, faces, vf_filter, p.cloth_vertex_count)
+        purpose = (prefilter, float(thickness), close)
+        vertex_face = self._query(
+            by_vertex, purpose, faces, vertex_queries, vertices, faces, vf_filter, p.cloth_vertex_count, close,
+        )
         if moved is not None:
             face_queries = _indices(moved[p.faces.long()].any(1))
             skip_vertex = wp.from_torch(moved.to(torch.int32), return_ctype=True)
-            from_faces = self._query(
+            (from_faces,) = self._query(
                 by_face, purpose, vertices, face_queries, faces, faces, [skip_vertex, *vf_filter], p.cloth_vertex_count,
             )
-            vertex_face = torch.cat([vertex_face, from_faces])
+            vertex_face = (torch.cat([vertex_face[0], from_faces]), vertex_face[1])
         queried = wp.from_torch(edge_queried.to(torch.int32), return_ctype=True)
         edge_edge = self._query(
             by_edge, purpose, edges, _indices(edge_queried), edges, edges, [queried, *ee_filter], p.cloth_edge_count,
+            close,
         )
-        return vertex_face, edge_edge
+        pairs = (vertex_face[0], edge_edge[0])
+        return pairs if close_thickness is None else (*pairs, vertex_face[1], edge_edge[1])
 
     def _query(
-        self, kernel, purpose: tuple[bool, float], tree_elements: ElementBoxes, queries: torch.Tensor,
+        self, kernel, purpose: tuple[bool, float, float], tree_elements: ElementBoxes, queries: torch.Tensor,
         query_elements: ElementBoxes, elements: ElementBoxes, extra: list, limit: int,
-    ) -> torch.Tensor:
+        close_thickness: float | None = None,
+    ) -> list[torch.Tensor]:
         """``_run_query`` on the tree of ``tree_elements`` with the tree boxes of
-        ``query_elements`` and the vertex indices of ``elements``, and a first output capacity
-        from what the same kernel found on its last call for the same ``purpose`` (prefilter on
-        or off, thickness), so it rarely has to run twice."""
-        key = (kernel.key, *purpose)
+        ``query_elements`` and the vertex indices of ``elements`` (and, for the kernels with a
+        close list, ``close_thickness``: negative for none), with first output capacities from
+        what the same kernel found on its last call for the same ``purpose`` (prefilter on or
+        off, thicknesses), so it rarely has to run twice."""
+        lists = 1 if close_thickness is None else 2
+        keys = [(kernel.key, *purpose, k) for k in range(lists)]
         expected = (1 if purpose[0] else 4) * queries.shape[0]
-        hint = max(expected, _CAPACITY_GROWTH * self._last_found.get(key, 0))
+        hints = [max(expected, _CAPACITY_GROWTH * self._last_found.get(key, 0)) for key in keys]
         boxes = query_elements.tree
-        pairs = _run_query(
+        if close_thickness is not None:
+            extra = [*extra, wp.float64(close_thickness)]
+        found = _run_query(
             kernel, tree_elements.tree.bvh, queries, boxes.lower_array, boxes.upper_array, elements.elements_array,
-            extra, limit, hint, queries.device,
+            extra, limit, hints, queries.device,
         )
-        self._last_found[key] = pairs.shape[0]
-        return pairs
+        for key, pairs in zip(keys, found):
+            self._last_found[key] = pairs.shape[0]
+        return found
 
 
 def _vec3d(positions: torch.Tensor) -> Any:
@@ -540,52 +610,61 @@ def _sorted_pairs(pairs: torch.Tensor) -> torch.Tensor:
 
 def _run_query(
     kernel, bvh: wp.Bvh, queries: torch.Tensor | None, query_lower: wp.array, query_upper: wp.array,
-    elements: wp.array, extra: list, limit: int, count_hint: int, device: torch.device,
-) -> torch.Tensor:
-    """Launch a pair kernel (one thread per query), growing its output until the pairs fit.
+    elements: wp.array, extra: list, limit: int, count_hints: list[int], device: torch.device,
+) -> list[torch.Tensor]:
+    """Launch a pair kernel (one thread per query), growing its outputs until the pairs fit.
 
     The kernel's inputs are ``bvh, [queries,] query_lower, query_upper, elements, *extra, limit,
-    capacity`` (``queries`` int32 [K] element indices, or ``None`` for one query per box). Given
-    ``queries``, the launch is split over threads (``run_in_chunks``), with the same result.
+    *capacities`` and its outputs ``count, *pairs`` (``queries`` int32 [K] element indices, or
+    ``None`` for one query per box; one capacity and one pair list per entry of
+    ``count_hints``, whose lengths are ``count[k]``). Given ``queries``, the launch is split
+    over threads (``run_in_chunks``), with the same result.
 
     Returns:
-        The pairs found, int64 [P, 2].
+        The pairs found, int64 [P_k, 2], for each list.
     """
+    lists = len(count_hints)
     if queries is not None and queries.shape[0] == 0:
-        return torch.zeros(0, 2, dtype=torch.int64, device=device)
+        return [torch.zeros(0, 2, dtype=torch.int64, device=device) for _ in range(lists)]
     if queries is None:
         return _run_query_chunk(kernel, bvh, [], query_lower.shape[0], query_lower, query_upper, elements, extra, limit,
-                                count_hint, device)
+                                count_hints, device)
     queries = queries.contiguous()
     total = queries.shape[0]
 
-    def chunk(start: int, stop: int) -> torch.Tensor:
+    def chunk(start: int, stop: int) -> list[torch.Tensor]:
         # each chunk has outputs of its own; in chunk order they are the pairs of one launch
         index = [wp.from_torch(queries[start:stop], return_ctype=True)]
-        hint = count_hint * (stop - start) // total
+        hints = [hint * (stop - start) // total for hint in count_hints]
         return _run_query_chunk(kernel, bvh, index, stop - start, query_lower, query_upper, elements, extra, limit,
-                                hint, device)
+                                hints, device)
 
-    return torch.cat(run_in_chunks(total, chunk, kernel=kernel, device=device))
+    chunks = run_in_chunks(total, chunk, kernel=kernel, device=device)
+    if len(chunks) == 1:
+        return chunks[0]
+    return [torch.cat([c[k] for c in chunks]) for k in range(lists)]
 
 
 def _run_query_chunk(
     kernel, bvh: wp.Bvh, index: list, dim: int, query_lower: wp.array, query_upper: wp.array, elements: wp.array,
-    extra: list, limit: int, count_hint: int, device: torch.device,
-) -> torch.Tensor:
+    extra: list, limit: int, count_hints: list[int], device: torch.device,
+) -> list[torch.Tensor]:
     """One launch of ``_run_query`` on ``dim`` queries (``index``: their indices, or empty for
-    one per box), growing its output until the pairs fit; int64 [P, 2]."""
-    capacity = max(64, count_hint)
+    one per box), growing its outputs until the pairs fit; int64 [P_k, 2] each."""
+    capacities = [max(64, hint) for hint in count_hints]
     while True:
-        count = torch.zeros(1, dtype=torch.int32, device=device)
-        pairs = torch.empty(capacity, 2, dtype=torch.int32, device=device)
+        count = torch.zeros(len(capacities), dtype=torch.int32, device=device)
+        pairs = [torch.empty(capacity, 2, dtype=torch.int32, device=device) for capacity in capacities]
         wp.launch(
             kernel, dim=dim,
-            inputs=[bvh.id, *index, query_lower, query_upper, elements, *extra, limit, capacity],
-            outputs=[wp.from_torch(count, return_ctype=True), wp.from_torch(pairs, dtype=wp.int32, return_ctype=True)],
+            inputs=[bvh.id, *index, query_lower, query_upper, elements, *extra, limit, *capacities],
+            outputs=[
+                wp.from_torch(count, return_ctype=True),
+                *(wp.from_torch(p, dtype=wp.int32, return_ctype=True) for p in pairs),
+            ],
             device=_warp_device(device),
         )
-        found = int(count.item())
-        if found <= capacity:
-            return pairs[:found].long()
-        capacity = 2 * found
+        found = count.tolist()
+        if all(f <= c for f, c in zip(found, capacities)):
+            return [p[:f].long() for p, f in zip(pairs, found)]
+        capacities = [c if f <= c else 2 * f for f, c in zip(found, capacities)]

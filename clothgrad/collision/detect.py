@@ -66,11 +66,20 @@ class ImpactDetector:
 
     Args:
         primitives: Cloth and obstacle faces and edges in the combined numbering.
+        proximity_thickness: The thickness of the ``close_pairs`` calls that follow impact
+            searches (a simulator's repulsion thickness) [m]: a full ``find`` (``moved=None``)
+            then also collects, in the same broad-phase traversal, the close candidates at its
+            end positions, and a ``close_pairs`` call at exactly those positions and this
+            thickness starts from them instead of a broad phase of its own (the next step's,
+            when the response moved nothing: on the 289-vertex wind mesh ~1 ms a step). The
+            pairs are the same, in the same order. ``None``: every ``close_pairs`` has its own.
     """
 
-    def __init__(self, primitives: PrimitiveSet):
+    def __init__(self, primitives: PrimitiveSet, *, proximity_thickness: float | None = None):
         self.primitives = primitives
         self.broad_phase = BroadPhase(primitives)
+        self.proximity_thickness = proximity_thickness
+        self._close_at_end: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
 
     def find(self, x0: torch.Tensor, x1: torch.Tensor, thickness: float, *, moved: torch.Tensor | None = None) -> Impacts:
         """Impacts of the straight-line motion from ``x0`` to ``x1`` ([N, 3] m, combined numbering).
@@ -84,7 +93,13 @@ class ImpactDetector:
         """
         p = self.primitives
         # only pairs that pass the conservative CCD prefilter reach the full CCD
-        vertex_face, edge_edge = self.broad_phase.impact_candidates(x0, x1, thickness, moved=moved)
+        if moved is None and self.proximity_thickness is not None:
+            vertex_face, edge_edge, *close = self.broad_phase.impact_candidates(
+                x0, x1, thickness, close_thickness=self.proximity_thickness,
+            )
+            self._close_at_end = (x1.detach().clone(), *close)
+        else:
+            vertex_face, edge_edge = self.broad_phase.impact_candidates(x0, x1, thickness, moved=moved)
         faces, edges = p.faces.long(), p.edges.long()
         vf_vertices = torch.cat([vertex_face[:, :1], faces[vertex_face[:, 1]]], dim=1)
         ee_vertices = torch.cat([edges[edge_edge[:, 0]], edges[edge_edge[:, 1]]], dim=1)
@@ -115,7 +130,14 @@ class ImpactDetector:
         """
         p = self.primitives
         # the prefilter only drops pairs provably farther apart; the distances below decide
-        vertex_face, edge_pairs = self.broad_phase.close_candidates(x, thickness)
+        stored = self._close_at_end
+        if (
+            stored is not None and thickness == self.proximity_thickness and stored[0].dtype == x.dtype
+            and stored[0].shape == x.shape and torch.equal(stored[0], x)
+        ):
+            vertex_face, edge_pairs = stored[1], stored[2]
+        else:
+            vertex_face, edge_pairs = self.broad_phase.close_candidates(x, thickness)
         faces, edges = p.faces.long(), p.edges.long()
         vf = torch.cat([vertex_face[:, :1], faces[vertex_face[:, 1]]], dim=1)
         ee = torch.cat([edges[edge_pairs[:, 0]], edges[edge_pairs[:, 1]]], dim=1)

@@ -239,6 +239,39 @@ def test_impact_candidates_with_moved_mask_are_the_pairs_touching_it():
     assert torch.equal(edge_edge, full_ee[touches_ee])
 
 
+@pytest.mark.parametrize("case", ["random", "pyramid"])
+def test_close_candidates_collected_by_an_impact_pass_are_those_of_a_close_query(case):
+    """An impact pass that also collects the close candidates at its end positions returns
+    the impact candidates of a pass without them, and a superset of ``close_candidates`` at
+    the end positions with those in the same order, so the pairs closer than the thickness
+    (what ``ImpactDetector.close_pairs`` keeps) are the same list."""
+    motions = [scene(seed) for seed in (0, 1, 2)] if case == "random" else [pyramid_motion()]
+    for primitives, x0, x1 in motions:
+        thickness, close_thickness = (0.002, 0.03) if case == "random" else (5e-5, 5e-3)
+        broad = BroadPhase(primitives)
+        broad.close_candidates(x0, close_thickness)  # builds the trees, as a simulator's first step
+        impacts = broad.impact_candidates(x0, x1, thickness)
+        vertex_face, edge_edge, close_vf, close_ee = broad.impact_candidates(
+            x0, x1, thickness, close_thickness=close_thickness,
+        )
+        assert torch.equal(vertex_face, impacts[0]) and torch.equal(edge_edge, impacts[1])
+        faces, edges = primitives.faces.long(), primitives.edges.long()
+        for collected, queried, vertices_of, distance in (
+            (close_vf, broad.close_candidates(x1, close_thickness)[0],
+             lambda p: torch.cat([p[:, :1], faces[p[:, 1]]], 1), lambda x: point_triangle(x).distance),
+            (close_ee, broad.close_candidates(x1, close_thickness)[1],
+             lambda p: torch.cat([edges[p[:, 0]], edges[p[:, 1]]], 1), lambda x: edge_edge_distance(x).distance),
+        ):
+            rows = {tuple(p): k for k, p in enumerate(collected.tolist())}
+            positions = [rows[tuple(p)] for p in queried.tolist()]
+            assert positions == sorted(positions)
+            near = lambda pairs: pairs[distance(x1[vertices_of(pairs)]) < close_thickness]  # noqa: E731
+            assert near(queried).shape[0] > 0 and torch.equal(near(collected), near(queried))
+        with pytest.raises(ValueError, match="full pass"):
+            broad.impact_candidates(x0, x1, thickness, moved=torch.ones(x0.shape[0], dtype=torch.bool),
+                                    close_thickness=close_thickness)
+
+
 def test_detector_finds_exactly_the_brute_force_impacts():
     """ImpactDetector.find (broad phase, prefilter, CCD) reports exactly the pairs, times and
     weights of the full CCD run on every admissible pair."""
