@@ -95,7 +95,7 @@ class Simulator:
         self.model = Model(scene, dtype=dtype, device=self.device)
         self._linear_solver = LinearSolver()
         self._patterns = PatternCache(self.model.pattern)
-        self._contact_pattern = GrowingPattern(self.model.pattern, self._patterns)
+        self._contact_pattern = GrowingPattern(self._patterns)
         self.collisions_enabled = "collision" not in scene.disable
         self._detector = None
         if self.collisions_enabled:
@@ -296,7 +296,7 @@ class Simulator:
         # depend on the contacts of earlier ones (a pattern with their blocks factorizes with
         # other rounding, 1e-11 m apart after 100 wind steps, enough to decide a blow-up); the
         # patterns it meets again come from the cache, analysed
-        self._contact_pattern = GrowingPattern(self.model.pattern, self._patterns)
+        self._contact_pattern = GrowingPattern(self._patterns)
         positions = [state.x]
         segment = checkpoint_every or num_steps
         done = 0
@@ -359,7 +359,7 @@ class Simulator:
             contact_gradients=self.contact_gradients == "full",
             geometry_x=geometry_x,
             linear_solver=self._linear_solver,
-            contact_pattern=GrowingPattern(self.model.pattern, self._patterns) if recomputed else self._contact_pattern,
+            contact_pattern=GrowingPattern(self._patterns) if recomputed else self._contact_pattern,
             stretching_grid=stretching_grid,
         )
         clock = time.perf_counter()

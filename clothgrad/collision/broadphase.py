@@ -135,25 +135,28 @@ def _kernels():
     # (``close_candidates(x1, close_thickness)``, given tree boxes inflated by it).
 
     @wp.func
-    def vertex_face_may_hit(
-        vertex: int, face: int, a: int, b: int, c: int, x0: wp.array(dtype=wp.vec3d),
-        x1: wp.array(dtype=wp.vec3d), vertex_boxes: EndBoxes, face_boxes: EndBoxes, thickness: wp.float64,
+    def pair_may_hit(
+        kind: int, p0: int, p1: int, p2: int, p3: int, x0: wp.array(dtype=wp.vec3d), x1: wp.array(dtype=wp.vec3d),
+        boxes_a: EndBoxes, i: int, boxes_b: EndBoxes, j: int, thickness: wp.float64,
     ):
-        if apart_in_every_slab(vertex_boxes, vertex, face_boxes, face, thickness):
+        # the CCD prefilter of the motion x0 → x1 of the pair (vertices p0 … p3) of element i of
+        # boxes_a and element j of boxes_b: the end-box separation first, then may_hit
+        if apart_in_every_slab(boxes_a, i, boxes_b, j, thickness):
             return False
-        start = wp.matrix_from_rows(x0[vertex], x0[a], x0[b], x0[c])
-        end = wp.matrix_from_rows(x1[vertex], x1[a], x1[b], x1[c])
-        return may_hit(VERTEX_FACE, start, end, thickness)
+        start = wp.matrix_from_rows(x0[p0], x0[p1], x0[p2], x0[p3])
+        end = wp.matrix_from_rows(x1[p0], x1[p1], x1[p2], x1[p3])
+        return may_hit(kind, start, end, thickness)
 
     @wp.func
-    def vertex_face_close_at_end(
-        vertex: int, face: int, a: int, b: int, c: int, x1: wp.array(dtype=wp.vec3d), vertex_boxes: EndBoxes,
-        face_boxes: EndBoxes, thickness: wp.float64,
+    def pair_close_at_end(
+        kind: int, p0: int, p1: int, p2: int, p3: int, x1: wp.array(dtype=wp.vec3d), boxes_a: EndBoxes, i: int,
+        boxes_b: EndBoxes, j: int, thickness: wp.float64,
     ):
-        if apart_at_end(vertex_boxes, vertex, face_boxes, face, thickness):
+        # the same prefilter for the motionless step at the end positions x1
+        if apart_at_end(boxes_a, i, boxes_b, j, thickness):
             return False
-        end = wp.matrix_from_rows(x1[vertex], x1[a], x1[b], x1[c])
-        return may_hit(VERTEX_FACE, end, end, thickness)
+        end = wp.matrix_from_rows(x1[p0], x1[p1], x1[p2], x1[p3])
+        return may_hit(kind, end, end, thickness)
 
     @wp.func
     def keep_vertex_face(
@@ -171,10 +174,14 @@ def _kernels():
             return
         if vertex >= cloth_vertex_count and a >= cloth_vertex_count:
             return
-        if prefilter == 0 or vertex_face_may_hit(vertex, face, a, b, c, x0, x1, vertex_boxes, face_boxes, thickness):
+        if prefilter == 0 or pair_may_hit(
+            VERTEX_FACE, vertex, a, b, c, x0, x1, vertex_boxes, vertex, face_boxes, face, thickness,
+        ):
             record(0, vertex, face, capacity, count, pairs)
         if close_thickness >= wp.float64(0.0):
-            if vertex_face_close_at_end(vertex, face, a, b, c, x1, vertex_boxes, face_boxes, close_thickness):
+            if pair_close_at_end(
+                VERTEX_FACE, vertex, a, b, c, x1, vertex_boxes, vertex, face_boxes, face, close_thickness,
+            ):
                 record(1, vertex, face, close_capacity, count, close_pairs)
 
     @wp.kernel(module="unique", enable_backward=False)
@@ -238,21 +245,15 @@ def _kernels():
                 continue
             first = wp.min(edge, other)
             second = wp.max(edge, other)
-            keep = bool(True)
-            if prefilter == 1:
-                if apart_in_every_slab(edge_boxes, edge, edge_boxes, other, thickness):
-                    keep = False
-                else:
-                    start = wp.matrix_from_rows(x0[a0], x0[a1], x0[b0], x0[b1])
-                    end = wp.matrix_from_rows(x1[a0], x1[a1], x1[b0], x1[b1])
-                    keep = may_hit(EDGE_EDGE, start, end, thickness)
-            if keep:
+            if prefilter == 0 or pair_may_hit(
+                EDGE_EDGE, a0, a1, b0, b1, x0, x1, edge_boxes, edge, edge_boxes, other, thickness,
+            ):
                 record(0, first, second, capacity, count, pairs)
             if close_thickness >= wp.float64(0.0):
-                if not apart_at_end(edge_boxes, edge, edge_boxes, other, close_thickness):
-                    end = wp.matrix_from_rows(x1[a0], x1[a1], x1[b0], x1[b1])
-                    if may_hit(EDGE_EDGE, end, end, close_thickness):
-                        record(1, first, second, close_capacity, count, close_pairs)
+                if pair_close_at_end(
+                    EDGE_EDGE, a0, a1, b0, b1, x1, edge_boxes, edge, edge_boxes, other, close_thickness,
+                ):
+                    record(1, first, second, close_capacity, count, close_pairs)
 
     @wp.kernel(module="unique")
     def edge_face_candidates(
@@ -275,10 +276,7 @@ def _kernels():
                 continue
             if a0 >= cloth_vertex_count and f0 >= cloth_vertex_count:
                 continue
-            slot = wp.atomic_add(count, 0, 1)
-            if slot < capacity:
-                pairs[slot, 0] = edge
-                pairs[slot, 1] = face
+            record(0, edge, face, capacity, count, pairs)
 
     return vertex_face_by_vertex, vertex_face_by_face, edge_edge_by_edge, edge_face_candidates
 
@@ -525,8 +523,9 @@ class BroadPhase:
             self._vertices = ElementBoxes(torch.arange(x0.shape[0], dtype=torch.int32, device=device)[:, None])
         faces, edges, vertices = self._faces, self._edges, self._vertices
         x_args = [_vec3d(x0), _vec3d(x1)]
+        box_ends = _vec3d(x1_boxes)
         for elements in (faces, edges, vertices):
-            elements.fit(*x_args, _vec3d(x1_boxes), margin)
+            elements.fit(*x_args, box_ends, margin)
         close = -1.0 if close_thickness is None else float(close_thickness)
         vf_filter = [*x_args, vertices.end_boxes, faces.end_boxes, float(thickness), int(prefilter)]
         ee_filter = [*x_args, edges.end_boxes, float(thickness), int(prefilter)]

@@ -131,10 +131,7 @@ class ImpactDetector:
         p = self.primitives
         # the prefilter only drops pairs provably farther apart; the distances below decide
         stored = self._close_at_end
-        if (
-            stored is not None and thickness == self.proximity_thickness and stored[0].dtype == x.dtype
-            and stored[0].shape == x.shape and torch.equal(stored[0], x)
-        ):
+        if stored is not None and thickness == self.proximity_thickness and torch.equal(stored[0], x):
             vertex_face, edge_pairs = stored[1], stored[2]
         else:
             vertex_face, edge_pairs = self.broad_phase.close_candidates(x, thickness)

@@ -24,7 +24,7 @@ from clothgrad.forces.wind import wind_forces
 from clothgrad.model import Model
 from clothgrad.solver.blocks import block_matvec
 from clothgrad.solver.linear import LinearSolver, block_solve
-from clothgrad.solver.patterns import GrowingPattern
+from clothgrad.solver.patterns import GrowingPattern, PatternCache
 from clothgrad.state import Params
 
 
@@ -171,7 +171,9 @@ class _ContactTerms:
         self.has_friction = bool((self.mu > 0).any())
         both = self.free[:, :, None] & self.free[:, None, :]
         keys = self.vertices[:, :, None] * model.vertex_count + self.vertices[:, None, :]
-        patterns = inputs.contact_pattern if inputs.contact_pattern is not None else GrowingPattern(model.pattern)
+        patterns = inputs.contact_pattern
+        if patterns is None:
+            patterns = GrowingPattern(PatternCache(model.pattern))
         self.pattern, self.static_index, located = patterns.locate(keys[both])
         self.slots = (
             torch.full(keys.shape, self.pattern.block_count, dtype=torch.int64, device=x.device)

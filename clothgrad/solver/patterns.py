@@ -65,16 +65,13 @@ class GrowingPattern:
     """The static pattern grown by contact blocks (see the module docstring).
 
     Args:
-        static: The static block pattern (faces, hinges, diagonal).
-        cache: The patterns met before, shared by the rollouts of a simulator (``None``: a
-            cache of this one's own).
+        cache: The patterns met before (on the static pattern it grows from), shared by the
+            rollouts of a simulator.
     """
 
-    def __init__(self, static: BlockPattern, cache: PatternCache | None = None):
-        if cache is not None and cache.static is not static:
-            raise ValueError("the pattern cache belongs to another static pattern")
-        self._cache = PatternCache(static) if cache is None else cache
-        self._use(self._cache.static_keys)
+    def __init__(self, cache: PatternCache):
+        self._cache = cache
+        self._use(cache.static_keys)
 
     def locate(self, keys: torch.Tensor) -> tuple[BlockPattern, torch.Tensor, torch.Tensor]:
         """The pattern for a step whose contacts add the blocks ``keys`` (``row · V + col``, int64 [N],

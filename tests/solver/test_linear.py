@@ -153,7 +153,7 @@ def test_contact_pattern_grows_only_for_new_blocks():
     the same analysis), grows for new blocks, and starts again from the static pattern when it
     would hold more than 1.5 times the blocks a step needs."""
     static = chain_pattern(12)
-    patterns = GrowingPattern(static)
+    patterns = GrowingPattern(PatternCache(static))
     n = 12
     pattern, static_index, index = patterns.locate(torch.tensor([0 * n + 5, 5 * n + 0, 0 * n + 5]))
     keys = pattern.rows * n + pattern.cols
@@ -171,21 +171,19 @@ def test_contact_pattern_grows_only_for_new_blocks():
 
 def test_growing_patterns_sharing_a_cache_meet_the_same_pattern_objects():
     """Two GrowingPatterns on one PatternCache (two rollouts of a simulator) get the same
-    pattern object for the same blocks, each starting from the static pattern; without the
+    pattern object for the same blocks, each starting from the static pattern; on another
     cache, or once the cache has dropped it (least recently used), a new object."""
     static = chain_pattern(12)
     n = 12
     cache = PatternCache(static)
-    first, second = GrowingPattern(static, cache), GrowingPattern(static, cache)
+    first, second = GrowingPattern(cache), GrowingPattern(cache)
     pair = torch.tensor([0 * n + 5, 5 * n + 0])
     grown = first.locate(pair)[0]
     assert second.locate(pair)[0] is grown
-    assert GrowingPattern(static).locate(pair)[0] is not grown
+    assert GrowingPattern(PatternCache(static)).locate(pair)[0] is not grown
     for k in range(patterns._PATTERNS_KEPT):
-        GrowingPattern(static, cache).locate(torch.tensor([(k + 2) * n + (k + 6) % n, ((k + 6) % n) * n + k + 2]))
-    assert GrowingPattern(static, cache).locate(pair)[0] is not grown
-    with pytest.raises(ValueError, match="another static pattern"):
-        GrowingPattern(chain_pattern(12), cache)
+        GrowingPattern(cache).locate(torch.tensor([(k + 2) * n + (k + 6) % n, ((k + 6) % n) * n + k + 2]))
+    assert GrowingPattern(cache).locate(pair)[0] is not grown
 
 
 def test_idle_factors_share_one_budget_over_the_analyses(monkeypatch):
