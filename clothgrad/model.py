@@ -191,8 +191,9 @@ class Model:
         if scene.proximity_selection == "closest_per_side":
             self.proximity_adjacency = PrimitiveAdjacency.build(
                 self.primitives.faces.cpu().numpy(), self.primitives.edges.cpu().numpy(), self.vertex_count,
-                self.face_count, topology.edge_count, device,
+                self.face_count, topology.edge_count,
             )
+            self._proximity_edge_faces = torch.as_tensor(self.proximity_adjacency.edge_faces, device=device)
 
     def _build_primitive_areas(self, face_area: np.ndarray, vertex_area: np.ndarray, topology) -> None:
         """Cloth areas of every primitive in the combined numbering (obstacles: +inf), for the
@@ -244,7 +245,7 @@ class Model:
         )
         face = torch.cat([self.primitive_face_area[: self.face_count], obstacle_face])
         vertex = torch.cat([self.primitive_vertex_area[: self.vertex_count], obstacle_vertex])
-        adjacent = self.proximity_adjacency.edge_faces
+        adjacent = self._proximity_edge_faces
         edge = torch.where(adjacent >= 0, face[adjacent.clamp(min=0)], 0.0).sum(1) / 3.0
         return vertex, face, edge
 

@@ -39,7 +39,8 @@ _INSIDE_TOLERANCE = 1e-6
 
 @dataclass(frozen=True)
 class PrimitiveAdjacency:
-    """What the side tests need of the combined (cloth then obstacle) primitives.
+    """What the side tests need of the combined (cloth then obstacle) primitives (host arrays:
+    the selection runs in NumPy).
 
     Attributes:
         faces: Vertex indices of all faces, int64 [F, 3].
@@ -49,18 +50,24 @@ class PrimitiveAdjacency:
         vertex_count: Cloth vertices V (vertices ``>= V`` are obstacle vertices).
         face_count: Cloth faces (faces ``>=`` it are obstacle faces).
         edge_count: Cloth edges (edges ``>=`` it are obstacle edges).
+        corners: Every corner of every cloth face as ``(vertex, next, previous)`` vertex indices,
+            grouped by vertex and, within a vertex, in corner-major order (corner 0 of every
+            face, then corner 1, then 2: the order of the sums of the vertex normals), int64 [3F', 3].
+        corner_start: Where each cloth vertex's corners begin in ``corners``, int64 [V + 1].
     """
 
-    faces: torch.Tensor
-    edges: torch.Tensor
-    edge_faces: torch.Tensor
+    faces: np.ndarray
+    edges: np.ndarray
+    edge_faces: np.ndarray
     vertex_count: int
     face_count: int
     edge_count: int
+    corners: np.ndarray
+    corner_start: np.ndarray
 
     @staticmethod
-    def build(faces: np.ndarray, edges: np.ndarray, vertex_count: int, face_count: int, edge_count: int,
-              device: torch.device) -> "PrimitiveAdjacency":
+    def build(faces: np.ndarray, edges: np.ndarray, vertex_count: int, face_count: int,
+              edge_count: int) -> "PrimitiveAdjacency":
         """From the combined faces [F, 3] and edges [E, 2] (int arrays)."""
         faces = np.asarray(faces, dtype=np.int64)
         edges = np.asarray(edges, dtype=np.int64)
@@ -75,10 +82,15 @@ class PrimitiveAdjacency:
                         edge_faces[index[(a, b)], 0] = f
                     elif (b, a) in index:
                         edge_faces[index[(b, a)], 1] = f
-        as_index = lambda a: torch.as_tensor(a, dtype=torch.int64, device=device)  # noqa: E731
+        cloth = faces[:face_count]
+        corners = np.concatenate([cloth[:, [k, (k + 1) % 3, (k + 2) % 3]] for k in range(3)])
+        corners = corners[np.argsort(corners[:, 0], kind="stable")]
+        corner_start = np.zeros(vertex_count + 1, dtype=np.int64)
+        np.cumsum(np.bincount(corners[:, 0], minlength=vertex_count), out=corner_start[1:])
         return PrimitiveAdjacency(
-            faces=as_index(faces), edges=as_index(edges), edge_faces=as_index(edge_faces),
+            faces=faces, edges=edges, edge_faces=edge_faces,
             vertex_count=vertex_count, face_count=face_count, edge_count=edge_count,
+            corners=corners, corner_start=corner_start,
         )
 
 
@@ -108,6 +120,10 @@ def select_closest_per_side(
 ) -> SelectedPairs:
     """DiffSim's proximity constraints among candidate pairs (module docstring).
 
+    The geometry is differentiable torch; the choice of the kept pairs (normals, wedges, sides,
+    the closest per key) runs in NumPy on the host, on the same values: a few dozen primitives
+    per step, where each torch operation would cost more than its arithmetic.
+
     Args:
         positions: Start positions of all (cloth then obstacle) vertices [m], [N, 3].
         cached_positions: Positions of the cached normals, same layout [m], [N, 3].
@@ -120,22 +136,20 @@ def select_closest_per_side(
         The constraints, their weights and normals (differentiable in ``positions``).
     """
     x = positions[vertices]  # [P, 4, 3]
-    weights, normal, distance, valid = _plane_and_line_geometry(x, edge_edge)
-    with torch.no_grad():
-        face_normal, vertex_normal = _cached_normals(cached_positions.detach(), adjacency)
-        n = normal.detach()
-        valid = valid & _in_wedges(x.detach(), weights.detach(), edge_edge, pair, face_normal, adjacency)
-        keys, rows = _candidate_keys(n, edge_edge, pair, vertices, face_normal, vertex_normal, adjacency)
-        keep = valid[rows]
-        keys, rows = keys[keep], rows[keep]
-        winners = _closest_per_key(keys, distance.detach()[rows], rows)
-    sign = torch.where(distance[winners] < 0, -1.0, 1.0).to(positions.dtype)
+    weights, normal, degenerate = _plane_and_line_geometry(x, edge_edge)
+    host = lambda t: t.detach().cpu().numpy()  # noqa: E731
+    winners, sign = _closest_pairs(
+        host(x), host(weights), host(normal), host(degenerate), host(edge_edge), host(pair), host(vertices),
+        host(cached_positions), adjacency,
+    )
+    winners = torch.as_tensor(winners, device=positions.device)
+    sign = torch.as_tensor(sign, dtype=positions.dtype, device=positions.device)
     return SelectedPairs(rows=winners, weights=weights[winners], normal=sign[:, None] * normal[winners])
 
 
 def _plane_and_line_geometry(x: torch.Tensor, edge_edge: torch.Tensor):
-    """Weights, unit normal, signed distance and validity (non-degenerate, interior) of each
-    candidate: the point–plane geometry for vertex–face rows, the line–line one for edge–edge."""
+    """Weights [P, 4], unit normal [P, 3] and degeneracy [P] of each candidate: the point–plane
+    geometry for vertex–face rows, the line–line one for edge–edge."""
     p, y0, y1, y2 = x.unbind(1)
     # vertex–face: normal of (y0, y1, y2), barycentric weights of the projection of p
     cross_vf = torch.linalg.cross(y1 - y0, y2 - y0)
@@ -164,42 +178,83 @@ def _plane_and_line_geometry(x: torch.Tensor, edge_edge: torch.Tensor):
     sum_f = torch.where(f0 + f1 == 0, 1.0, f0 + f1)
     w_ee = torch.stack([e0 / sum_e, e1 / sum_e, -f0 / sum_f, -f1 / sum_f], dim=1)
     weights = torch.where(edge_edge[:, None], w_ee, w_vf)
-    distance = (weights[:, :, None] * x).sum(1).mul(n).sum(1)
-    with torch.no_grad():
-        bounds = torch.where(edge_edge[:, None], torch.tensor([1.0, 1.0, -1.0, -1.0], dtype=x.dtype, device=x.device),
-                             torch.tensor([0.0, -1.0, -1.0, -1.0], dtype=x.dtype, device=x.device))
-        signed = weights.detach() * bounds
-        inside = torch.where(edge_edge, signed.min(1).values, signed[:, 1:].min(1).values) >= -_INSIDE_TOLERANCE
-    return weights, n, distance, inside & ~degenerate
+    return weights, n, degenerate
 
 
-def _cached_normals(cached: torch.Tensor, adjacency: PrimitiveAdjacency) -> tuple[torch.Tensor, torch.Tensor]:
-    """Unit face normals [F, 3] of all faces and DiffSim's vertex normals [V, 3] of the cloth."""
-    faces = adjacency.faces
-    corners = cached[faces]  # [F, 3, 3]
-    face_normal = _normalize(torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]))
-    # all three corners of every cloth face at once, corner-major (corner 0 of every face, then
-    # corner 1, then 2: the order of the sums into each vertex)
-    cloth = faces[: adjacency.face_count].T
-    node = cached[cloth]  # [3, F, 3]
-    e1, e2 = node[[1, 2, 0]] - node, node[[2, 0, 1]] - node
-    scale = 2 * (e1 * e1).sum(2) * (e2 * e2).sum(2)
-    contribution = torch.linalg.cross(e1, e2) / scale[:, :, None]
-    vertex_sum = cached.new_zeros(adjacency.vertex_count, 3).index_add_(0, cloth.reshape(-1), contribution.reshape(-1, 3))
-    return face_normal, _normalize(vertex_sum)
+def _closest_pairs(x, weights, normal, degenerate, edge_edge, pair, vertices, cached,
+                   adjacency: PrimitiveAdjacency) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of the kept constraints, in key order, and the signs (±1) that orient their normals
+    (NumPy arrays as ``select_closest_per_side``'s inputs and its geometry's outputs)."""
+    distance = _dot(np.sum(weights[:, :, None] * x, axis=1), normal)
+    bounds = np.where(edge_edge[:, None], [1.0, 1.0, -1.0, -1.0], [0.0, -1.0, -1.0, -1.0])
+    signed = weights * bounds
+    inside = np.where(edge_edge, signed.min(1), signed[:, 1:].min(1)) >= -_INSIDE_TOLERANCE
+    face_normal, vertex_normal = _cached_normals(cached, edge_edge, pair, vertices, adjacency)
+    valid = inside & ~degenerate & _in_wedges(x, weights, edge_edge, pair, face_normal, adjacency)
+    keys, rows = _candidate_keys(normal, edge_edge, pair, vertices, face_normal, vertex_normal, adjacency)
+    keep = valid[rows]
+    keys, rows = keys[keep], rows[keep]
+    winners = _closest_per_key(keys, distance[rows], rows)
+    return winners, np.where(distance[winners] < 0, -1.0, 1.0)
 
 
-def _normalize(v: torch.Tensor) -> torch.Tensor:
-    length = v.norm(dim=1, keepdim=True)
-    return v / torch.where(length == 0, 1.0, length)
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a × b`` along the last axis by torch's kernel (it fuses multiply–adds, so NumPy's own
+    cross differs in the last bit: the normals must be those of the torch geometry)."""
+    return torch.linalg.cross(torch.from_numpy(a), torch.from_numpy(b)).numpy()
 
 
-def _in_wedges(x, weights, edge_edge, pair, face_normal, adjacency: PrimitiveAdjacency) -> torch.Tensor:
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise ``a · b`` [K] of [K, 3] arrays, summed in order (as torch's ``(a * b).sum(1)``)."""
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
+
+
+def _normalize(v: np.ndarray) -> np.ndarray:
+    """Rows of ``v`` [K, 3] scaled to unit length (zero rows stay zero); torch's norm, as ``_cross``."""
+    length = torch.linalg.vector_norm(torch.from_numpy(v), dim=1, keepdim=True).numpy()
+    return v / np.where(length == 0, 1.0, length)
+
+
+def _cached_normals(cached, edge_edge, pair, vertices, adjacency: PrimitiveAdjacency):
+    """Unit face normals [F, 3] and DiffSim's vertex normals [V, 3] at the cached positions
+    ``cached`` [N, 3], filled in only where the candidates' tests read them (zero elsewhere): the
+    cloth faces of vertex–face rows and the faces beside edge–edge rows' edges; the cloth vertices
+    of vertex–face rows and the ends of edge–edge rows' cloth edges.
+
+    A vertex normal sums its corners' ``e1 × e2 / (2 |e1|² |e2|²)`` in corner-major order
+    (``PrimitiveAdjacency.corners``), as one scatter over all cloth faces would."""
+    face_normal = np.zeros((adjacency.faces.shape[0], 3), dtype=cached.dtype)
+    vertex_normal = np.zeros((adjacency.vertex_count, 3), dtype=cached.dtype)
+    vf_point, vf_face = pair[~edge_edge].T
+    ee_pair, ee_vertices = pair[edge_edge], vertices[edge_edge]
+    faces = np.unique(np.concatenate([vf_face[vf_face < adjacency.face_count], adjacency.edge_faces[ee_pair].reshape(-1)]))
+    faces = faces[faces >= 0]
+    if faces.size:
+        corners = cached[adjacency.faces[faces]]  # [K, 3, 3]
+        face_normal[faces] = _normalize(_cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]))
+    cloth_edge_ends = ee_vertices[np.repeat(ee_pair < adjacency.edge_count, 2, axis=1)]
+    points = np.unique(np.concatenate([vf_point[vf_point < adjacency.vertex_count], cloth_edge_ends]))
+    if points.size:
+        first = adjacency.corner_start[points]
+        count = adjacency.corner_start[points + 1] - first
+        owner = np.repeat(np.arange(points.size), count)
+        entry = np.repeat(first - np.cumsum(count) + count, count) + np.arange(owner.size)
+        corner = cached[adjacency.corners[entry]]  # [C, 3 (vertex, next, previous), 3]
+        e1, e2 = corner[:, 1] - corner[:, 0], corner[:, 2] - corner[:, 0]
+        contribution = _cross(e1, e2) / (2 * _dot(e1, e1) * _dot(e2, e2))[:, None]
+        vertex_sum = torch.zeros(points.size, 3, dtype=torch.from_numpy(contribution).dtype).index_add_(
+            0, torch.from_numpy(owner), torch.from_numpy(contribution)
+        )
+        vertex_normal[points] = _normalize(vertex_sum.numpy())
+    return face_normal, vertex_normal
+
+
+def _in_wedges(x, weights, edge_edge, pair, face_normal, adjacency: PrimitiveAdjacency) -> np.ndarray:
     """ARCSim's ``in_wedge`` for edge–edge rows (True for vertex–face rows): each edge's closest
     point must lie on the inner side of the other edge's adjacent faces."""
-    inside = torch.ones(x.shape[0], dtype=torch.bool, device=x.device)
-    rows = edge_edge.nonzero()[:, 0]
-    if rows.numel() == 0:
+    inside = np.ones(x.shape[0], dtype=bool)
+    rows = np.flatnonzero(edge_edge)
+    if rows.size == 0:
         return inside
     xr, wr = x[rows], weights[rows]
     point_on_first = (1 - wr[:, 1:2]) * xr[:, 0] + wr[:, 1:2] * xr[:, 1]
@@ -210,16 +265,15 @@ def _in_wedges(x, weights, edge_edge, pair, face_normal, adjacency: PrimitiveAdj
     return inside
 
 
-def _in_wedge(point, edge, n0, n1, face_normal, adjacency: PrimitiveAdjacency) -> torch.Tensor:
+def _in_wedge(point, edge, n0, n1, face_normal, adjacency: PrimitiveAdjacency) -> np.ndarray:
     """``point`` [K, 3] against edge ``(n0, n1)``'s faces: ``(b − a) · (n_face × (point − a)) >= 0``
     with ``(a, b) = (n0, n1)`` for the face on side 0 and ``(n1, n0)`` on side 1."""
-    ok = torch.ones(point.shape[0], dtype=torch.bool, device=point.device)
+    ok = np.ones(point.shape[0], dtype=bool)
     for side, (a, b) in enumerate(((n0, n1), (n1, n0))):
         face = adjacency.edge_faces[edge, side]
-        has = face >= 0
-        normal = face_normal[face.clamp(min=0)]
-        value = ((b - a) * torch.linalg.cross(normal, point - a)).sum(1)
-        ok &= ~has | (value >= 0)
+        normal = face_normal[np.maximum(face, 0)]
+        value = _dot(b - a, _cross(normal, point - a))
+        ok &= (face < 0) | (value >= 0)
     return ok
 
 
@@ -229,39 +283,37 @@ def _candidate_keys(n, edge_edge, pair, vertices, face_normal, vertex_normal, ad
     vf = ~edge_edge
     big = 2 * (max(adjacency.vertex_count, adjacency.face_count, adjacency.edge_count) + 1)
     keys, rows = [], []
-    rows_all = torch.arange(n.shape[0], device=n.device)
+    rows_all = np.arange(n.shape[0])
 
-    def add(kind: int, primitive: torch.Tensor, side: torch.Tensor, mask: torch.Tensor) -> None:
-        keys.append((kind * big + 2 * primitive + side.long())[mask])
+    def add(kind: int, primitive: np.ndarray, side: np.ndarray, mask: np.ndarray) -> None:
+        keys.append((kind * big + 2 * primitive + side)[mask])
         rows.append(rows_all[mask])
 
     # vertex–face: the vertex (if cloth) by n·n_p, the face (if cloth) by −n·n_f
     point, face = pair[:, 0], pair[:, 1]
     cloth_point = vf & (point < adjacency.vertex_count)
-    side = (n * vertex_normal[torch.where(cloth_point, point, 0)]).sum(1) < 0
+    side = _dot(n, vertex_normal[np.where(cloth_point, point, 0)]) < 0
     add(0, point, side, cloth_point)
     cloth_face = vf & (face < adjacency.face_count)
-    side = (-n * face_normal[torch.where(cloth_face, face, 0)]).sum(1) < 0
+    side = _dot(-n, face_normal[np.where(cloth_face, face, 0)]) < 0
     add(1, face, side, cloth_face)
     # edge–edge: each cloth edge by the sum of its vertices' normals
     for column, sign in ((0, 1.0), (1, -1.0)):
         edge = pair[:, column]
         cloth_edge = edge_edge & (edge < adjacency.edge_count)
-        ends = torch.where(cloth_edge[:, None], vertices[:, 2 * column: 2 * column + 2], 0)
+        ends = np.where(cloth_edge[:, None], vertices[:, 2 * column: 2 * column + 2], 0)
         edge_normal = vertex_normal[ends[:, 0]] + vertex_normal[ends[:, 1]]
-        side = (sign * n * edge_normal).sum(1) < 0
+        side = _dot(sign * n, edge_normal) < 0
         add(2, edge, side, cloth_edge)
-    return torch.cat(keys), torch.cat(rows)
+    return np.concatenate(keys), np.concatenate(rows)
 
 
-def _closest_per_key(keys: torch.Tensor, distance: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+def _closest_per_key(keys: np.ndarray, distance: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """For each distinct key the row of smallest |distance| (ties: the lowest row), in key order."""
-    if keys.numel() == 0:
+    if keys.size == 0:
         return rows
-    order = torch.argsort(rows, stable=True)
-    order = order[torch.argsort(distance.abs()[order], stable=True)]
-    order = order[torch.argsort(keys[order], stable=True)]
+    order = np.lexsort((rows, np.abs(distance), keys))
     sorted_keys = keys[order]
-    first = torch.ones_like(sorted_keys, dtype=torch.bool)
+    first = np.ones(sorted_keys.shape[0], dtype=bool)
     first[1:] = sorted_keys[1:] != sorted_keys[:-1]
     return rows[order[first]]

@@ -26,7 +26,7 @@ FACES = np.array([[0, 7, 8], [1, 2, 3], [4, 5, 6]])
 
 def adjacency() -> PrimitiveAdjacency:
     edges = mesh_edges(FACES)
-    return PrimitiveAdjacency.build(FACES, edges, 9, 3, edges.shape[0], torch.device("cpu"))
+    return PrimitiveAdjacency.build(FACES, edges, 9, 3, edges.shape[0])
 
 
 def vertex_face_candidates(pairs: list[tuple[int, int]]):
@@ -50,7 +50,7 @@ def test_a_vertex_keeps_one_face_per_side():
     0's normal: the vertex keeps both, and each face keeps the vertex (four constraints)."""
     faces = np.array([[0, 7, 8], [1, 3, 2], [4, 5, 6]])
     edges = mesh_edges(faces)
-    adj = PrimitiveAdjacency.build(faces, edges, 9, 3, edges.shape[0], torch.device("cpu"))
+    adj = PrimitiveAdjacency.build(faces, edges, 9, 3, edges.shape[0])
     vertices = torch.tensor([[0, *faces[1]], [0, *faces[2]]])
     selected = select_closest_per_side(POSITIONS, POSITIONS, vertices, torch.zeros(2, dtype=torch.bool),
                                        torch.tensor([[0, 1], [0, 2]]), adj)
@@ -78,7 +78,7 @@ def test_edge_edge_weights_are_the_closest_points_of_interior_crossings():
                       [0.3, -0.5, 0.002], [0.3, 0.5, 0.002], [0.8, 0.0, 0.5]], dtype=F64)
     faces = np.array([[0, 1, 2], [3, 5, 4]])
     edges = mesh_edges(faces)
-    adj = PrimitiveAdjacency.build(faces, edges, 6, 2, edges.shape[0], torch.device("cpu"))
+    adj = PrimitiveAdjacency.build(faces, edges, 6, 2, edges.shape[0])
     e0 = int(np.flatnonzero((edges == [0, 1]).all(1))[0])
     e1 = int(np.flatnonzero(np.isin(edges, [3, 4]).all(1))[0])
     vertices = torch.tensor([[*edges[e0], *edges[e1]]])
@@ -126,3 +126,40 @@ def test_project_outside_averages_proposals_by_their_squared_length():
     pair = contacts([[0, 1, 2, 3]], [[1.0, -1.0, 0.0, 0.0]], [[0.0, 0.0, 1.0]])
     shift = project_outside(two, pair, inverse_mass, 5e-4, 2)
     torch.testing.assert_close(shift[:, 2], torch.tensor([0.75e-4, -2.25e-4], dtype=F64))
+
+
+def test_the_normals_the_tests_read_are_those_of_all_faces_to_the_last_bit():
+    """The selection computes face and vertex normals only where the candidates read them; there
+    they equal, bit for bit, the normals of one pass over every face (unit face normals, and
+    DiffSim's vertex normals summed corner-major over the incident faces)."""
+    from clothgrad.collision.closest_per_side import _cached_normals
+    from clothgrad.mesh.grid import grid_mesh
+
+    mesh = grid_mesh(6, 5, width=1.0, height=0.8)
+    faces = np.asarray(mesh.faces)
+    edges = mesh_edges(faces)
+    count = mesh.vertices.shape[0]
+    cached = np.asarray(mesh.vertices, dtype=np.float64) + np.random.default_rng(3).normal(0, 0.05, (count, 3))
+    adj = PrimitiveAdjacency.build(faces, edges, count, faces.shape[0], edges.shape[0])
+    # reference: every face, every corner, one scatter in corner-major order
+    x = torch.from_numpy(cached)
+    corners = x[torch.from_numpy(faces)]
+    unit = lambda v: v / v.norm(dim=1, keepdim=True)  # noqa: E731
+    all_faces = unit(torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]))
+    node = x[torch.from_numpy(faces).T]
+    e1, e2 = node[[1, 2, 0]] - node, node[[2, 0, 1]] - node
+    term = torch.linalg.cross(e1, e2) / (2 * (e1 * e1).sum(2) * (e2 * e2).sum(2))[:, :, None]
+    all_vertices = unit(x.new_zeros(count, 3).index_add_(0, torch.from_numpy(faces).T.reshape(-1), term.reshape(-1, 3)))
+    # candidates: three vertex–face and two edge–edge pairs
+    vf = [(0, 7), (13, 2), (29, 40)]
+    ee = [(3, 17), (25, 60)]
+    vertices = np.array([[p, *faces[f]] for p, f in vf] + [[*edges[a], *edges[b]] for a, b in ee])
+    pair = np.array(vf + ee)
+    edge_edge = np.array([False] * 3 + [True] * 2)
+    face_normal, vertex_normal = _cached_normals(cached, edge_edge, pair, vertices, adj)
+    read_faces = {7, 2, 40} | {int(f) for f in adj.edge_faces[pair[3:]].reshape(-1) if f >= 0}
+    read_vertices = {0, 13, 29} | {int(v) for v in vertices[3:].reshape(-1)}
+    assert np.array_equal(face_normal[sorted(read_faces)], all_faces[sorted(read_faces)].numpy())
+    assert np.array_equal(vertex_normal[sorted(read_vertices)], all_vertices[sorted(read_vertices)].numpy())
+    others = sorted(set(range(count)) - read_vertices)
+    assert not vertex_normal[others].any() and not face_normal[sorted(set(range(faces.shape[0])) - read_faces)].any()
