@@ -68,11 +68,12 @@ class _ScatterSum(torch.autograd.Function):
             return torch.from_numpy(np.ascontiguousarray(summed, dtype=summed.dtype)).to(values.dtype)
         return scatter._matrix(values.dtype) @ values
 
-    # y_m = Σ_{n: index[n] = m} x_n, so ∂L/∂x_n = ∂L/∂y_{index[n]}: a gather.
+    # y_m = Σ_{n: index[n] = m} x_n, so ∂L/∂x_n = ∂L/∂y_{index[n]}: a gather (index_select:
+    # 2–3× faster than advanced indexing on CPU for these ~10⁵-row gathers).
     @staticmethod
     def backward(ctx, grad):  # type: ignore[override]
         (index,) = ctx.saved_tensors
-        return grad[index], None
+        return grad.index_select(0, index), None
 
 
 def block_matvec(blocks: torch.Tensor, cols: torch.Tensor, row_scatter: Scatter, x: torch.Tensor) -> torch.Tensor:

@@ -315,7 +315,7 @@ class _BlockSolve(torch.autograd.Function):
         pattern = factorization.pattern
         rows = pattern.rows.to(solution.device)
         cols = pattern.cols.to(solution.device)
-        grad_blocks = -d[rows][:, :, None] * solution[cols][:, None, :]
+        grad_blocks = d.index_select(0, rows).neg_()[:, :, None] * solution.index_select(0, cols)[:, None, :]
         return grad_blocks, d, None, None
 
 
