@@ -29,6 +29,7 @@ from clothgrad.forces._warp import Arg, ElementKernel, element_kernel_apply, war
 def _kernel(dtype: torch.dtype) -> ElementKernel:
     T = warp_types(dtype)
     scalar, vec3, mat33 = T.scalar, T.vec3, T.mat33
+    mat43 = wp.types.matrix((4, 3), scalar)
     tenth = wp.constant(scalar(0.1))
 
     @wp.func
@@ -58,6 +59,42 @@ def _kernel(dtype: torch.dtype) -> ElementKernel:
             ub = wp.normalize(nb)
             theta = wp.atan2(wp.dot(wp.cross(ua, ub), wp.normalize(e)), wp.dot(ua, ub))
         return theta
+
+    @wp.func
+    def write_hinge(
+        h: int, c: scalar, gap: scalar, grads: mat43, force: wp.array(dtype=vec3), jac: wp.array(dtype=mat33)
+    ):
+        """Forces ``−c (θ − θ̄) ∇θ_i`` and blocks ``−c ∇θ_i ∇θ_jᵀ`` of hinge ``h``."""
+        for i in range(4):
+            force[4 * h + i] = -c * gap * grads[i]
+            for j in range(4):
+                jac[16 * h + 4 * i + j] = -c * wp.outer(grads[i], grads[j])
+
+    # Warp's generated adjoint of the sixteen unrolled blocks costs ~4× their forward; written
+    # out, with φ_i = ∂L/∂f_i and G_ij = ∂L/∂J_ij: ∂L/∂c = −(θ − θ̄) Σ φ_i·∇θ_i − Σ ∇θ_iᵀ G_ij ∇θ_j,
+    # ∂L/∂∇θ_i = −c (θ − θ̄) φ_i − c Σ_j (G_ij + G_jiᵀ) ∇θ_j.
+    @wp.func_grad(write_hinge)
+    def adjoint_write_hinge(
+        h: int, c: scalar, gap: scalar, grads: mat43, force: wp.array(dtype=vec3), jac: wp.array(dtype=mat33)
+    ):
+        adj_force = wp.adjoint[force]
+        adj_jac = wp.adjoint[jac]
+        along = scalar(0.0)  # Σ φ_i·∇θ_i
+        quadratic = scalar(0.0)  # Σ ∇θ_iᵀ G_ij ∇θ_j
+        adj_grads = mat43()
+        for i in range(4):
+            phi = adj_force[4 * h + i]
+            along += wp.dot(phi, grads[i])
+            pulled = -c * gap * phi
+            for j in range(4):
+                g_ij = adj_jac[16 * h + 4 * i + j]
+                g_ji = adj_jac[16 * h + 4 * j + i]
+                quadratic += wp.dot(grads[i], g_ij * grads[j])
+                pulled -= c * (g_ij * grads[j] + wp.transpose(g_ji) * grads[j])
+            adj_grads[i] = pulled
+        wp.adjoint[c] += -gap * along - quadratic
+        wp.adjoint[gap] += -c * along
+        wp.adjoint[grads] += adj_grads
 
     @wp.kernel(module="unique")
     def bending(
@@ -99,10 +136,7 @@ def _kernel(dtype: torch.dtype) -> ElementKernel:
         area = rest_area[h]
         ke = stiffness(table, row[h], tenth * curvature * length / area)
         c = ke * length * length / (scalar(4.0) * area)
-        for i in range(4):
-            force[4 * h + i] = -c * (theta - rest_angle[h]) * grads[i]
-            for j in range(4):
-                jac[16 * h + 4 * i + j] = -c * wp.outer(grads[i], grads[j])
+        write_hinge(h, c, theta - rest_angle[h], grads, force, jac)
 
     inputs = (Arg(vec3), Arg(vec3), Arg(wp.int32, 2), Arg(scalar), Arg(scalar), Arg(scalar), Arg(scalar), Arg(scalar, 2), None)
     return ElementKernel(bending, inputs, (Arg(vec3), Arg(mat33)))

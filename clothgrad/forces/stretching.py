@@ -117,6 +117,128 @@ def _kernels(dtype: torch.dtype) -> tuple[ElementKernel, ElementKernel]:
                 )
                 jac[9 * f + 3 * a + b] = -area * h
 
+    # Warp's generated adjoint of the nine unrolled blocks above costs ~9× their forward (every
+    # temporary of the unrolled loops gets an adjoint), so the adjoint is written out: with
+    # Φ_a = −A ∂L/∂f_a and G_ab = ∂L/∂J_ab, the forces' and blocks' pullbacks to k, x_u, x_v,
+    # the weights and the area, through the sums S_uu = Σ wu_a wu_b G_ab, S_vv, S_uv
+    # (wu_a wv_b), S_vu (wv_a wu_b), and per vertex a the row and column sums of G by the weights.
+    @wp.func_grad(write_element)
+    def adjoint_write_element(
+        f: int, k: vec4, xu: vec3, xv: vec3, wu: vec3, wv: vec3, area: scalar,
+        force: wp.array(dtype=vec3), jac: wp.array(dtype=mat33),
+    ):
+        half = scalar(0.5)
+        zero = scalar(0.0)
+        g00 = half * (wp.dot(xu, xu) - scalar(1.0))
+        g11 = half * (wp.dot(xv, xv) - scalar(1.0))
+        g01 = half * wp.dot(xu, xv)
+        s00 = k[0] * g00 + k[1] * g11
+        s11 = k[1] * g00 + k[2] * g11
+        g00p = wp.max(g00, zero)
+        g11p = wp.max(g11, zero)
+        uu = wp.outer(xu, xu)
+        vv = wp.outer(xv, xv)
+        uv = wp.outer(xu, xv)
+        eye = wp.identity(n=3, dtype=scalar)
+        adj_force = wp.adjoint[force]
+        adj_jac = wp.adjoint[jac]
+        # forces: f_a = −A (s00 wu_a xu + s11 wv_a xv + k3 g01 (wu_a xv + wv_a xu))
+        pu = vec3()
+        pv = vec3()
+        adj_wu = vec3()
+        adj_wv = vec3()
+        adj_area = zero
+        for a in range(3):
+            phi = adj_force[3 * f + a]
+            pu += wu[a] * phi
+            pv += wv[a] * phi
+            along_u = s00 * xu + k[3] * g01 * xv
+            along_v = s11 * xv + k[3] * g01 * xu
+            adj_wu[a] = -area * wp.dot(phi, along_u)
+            adj_wv[a] = -area * wp.dot(phi, along_v)
+            adj_area -= wp.dot(phi, wu[a] * along_u + wv[a] * along_v)
+        pu = -area * pu
+        pv = -area * pv
+        adj_s00 = wp.dot(pu, xu)
+        adj_s11 = wp.dot(pv, xv)
+        mixed = wp.dot(pu, xv) + wp.dot(pv, xu)
+        adj_k = vec4(adj_s00 * g00, adj_s00 * g11 + adj_s11 * g00, adj_s11 * g11, g01 * mixed)
+        adj_g00 = k[0] * adj_s00 + k[1] * adj_s11
+        adj_g11 = k[1] * adj_s00 + k[2] * adj_s11
+        adj_g01 = k[3] * mixed
+        adj_xu = s00 * pu + k[3] * g01 * pv
+        adj_xv = s11 * pv + k[3] * g01 * pu
+        # blocks: J_ab = −A h_ab (the forward's h); sums of G = ∂L/∂J (scaled by −A at the end)
+        suu = mat33()
+        svv = mat33()
+        suv = mat33()
+        svu = mat33()
+        shear = zero  # Σ_ab s_aᵀ G_ab s_b with s_a = wu_a xv + wv_a xu
+        shear_u = vec3()  # ∂shear/∂xu
+        shear_v = vec3()
+        for a in range(3):
+            s_a = wu[a] * xv + wv[a] * xu
+            m1 = mat33()  # Σ_b wu_b G_ab
+            n1 = mat33()  # Σ_b wv_b G_ab
+            m2 = mat33()  # Σ_b wu_b G_ba
+            n2 = mat33()  # Σ_b wv_b G_ba
+            t = vec3()  # ∂shear/∂s_a = Σ_b G_ab s_b + G_baᵀ s_b
+            for b in range(3):
+                s_b = wu[b] * xv + wv[b] * xu
+                g_ab = adj_jac[9 * f + 3 * a + b]
+                g_ba = adj_jac[9 * f + 3 * b + a]
+                m1 += wu[b] * g_ab
+                n1 += wv[b] * g_ab
+                m2 += wu[b] * g_ba
+                n2 += wv[b] * g_ba
+                t += g_ab * s_b + wp.transpose(g_ba) * s_b
+                shear += wp.dot(s_a, g_ab * s_b)
+            suu += wu[a] * m1
+            svv += wv[a] * n1
+            suv += wu[a] * n1
+            svu += wv[a] * m1
+            shear_u += wv[a] * t
+            shear_v += wu[a] * t
+            m = m1 + m2
+            n = n1 + n2
+            adj_wu[a] += -area * (
+                k[0] * (wp.ddot(m, uu) + g00p * wp.trace(m))
+                + k[1] * (wp.ddot(n1, uv) + wp.ddot(n2, wp.transpose(uv)) + g11p * wp.trace(m))
+                + half * k[3] * wp.dot(xv, t)
+            )
+            adj_wv[a] += -area * (
+                k[2] * (wp.ddot(n, vv) + g11p * wp.trace(n))
+                + k[1] * (wp.ddot(m1, wp.transpose(uv)) + wp.ddot(m2, uv) + g00p * wp.trace(n))
+                + half * k[3] * wp.dot(xu, t)
+            )
+        on_k0 = wp.ddot(suu, uu) + g00p * wp.trace(suu)
+        on_k2 = wp.ddot(svv, vv) + g11p * wp.trace(svv)
+        on_k1 = wp.ddot(suv, uv) + wp.ddot(svu, wp.transpose(uv)) + g00p * wp.trace(svv) + g11p * wp.trace(suu)
+        on_k3 = half * shear
+        adj_k += -area * vec4(on_k0, on_k1, on_k2, on_k3)
+        adj_area -= k[0] * on_k0 + k[1] * on_k1 + k[2] * on_k2 + k[3] * on_k3
+        adj_g00p = -area * (k[0] * wp.trace(suu) + k[1] * wp.trace(svv))
+        adj_g11p = -area * (k[2] * wp.trace(svv) + k[1] * wp.trace(suu))
+        if g00 > zero:
+            adj_g00 += adj_g00p
+        if g11 > zero:
+            adj_g11 += adj_g11p
+        adj_xu += -area * (
+            k[0] * ((suu + wp.transpose(suu)) * xu) + k[1] * (suv * xv + wp.transpose(svu) * xv) + half * k[3] * shear_u
+        )
+        adj_xv += -area * (
+            k[2] * ((svv + wp.transpose(svv)) * xv) + k[1] * (wp.transpose(suv) * xu + svu * xu) + half * k[3] * shear_v
+        )
+        # the strains: g00 = ½(xu·xu − 1), g11 = ½(xv·xv − 1), g01 = ½ xu·xv
+        adj_xu += adj_g00 * xu + half * adj_g01 * xv
+        adj_xv += adj_g11 * xv + half * adj_g01 * xu
+        wp.adjoint[k] += adj_k
+        wp.adjoint[xu] += adj_xu
+        wp.adjoint[xv] += adj_xv
+        wp.adjoint[wu] += adj_wu
+        wp.adjoint[wv] += adj_wv
+        wp.adjoint[area] += adj_area
+
     @wp.func
     def deformation(x: wp.array(dtype=vec3), faces: wp.array2d(dtype=wp.int32), f: int, wu: vec3, wv: vec3):
         x0 = x[faces[f, 0]]

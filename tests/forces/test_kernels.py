@@ -74,15 +74,19 @@ def test_stretching_blocks_are_the_psd_hessian(model):
         torch.testing.assert_close(jac[f], expected, rtol=1e-10, atol=1e-10 * hess.abs().max().item())
 
 
+@pytest.mark.parametrize("scale", [1.05, 0.97])  # stretched, and compressed (clamped geometric terms)
 @pytest.mark.parametrize("tabulated", [False, True])
-def test_stretching_kernel_gradcheck(model, tabulated):
-    """The stretching kernel's Warp adjoint matches finite differences (forces and blocks)."""
-    x = deformed(model, 1.05, 0.01).requires_grad_(True)
+def test_stretching_kernel_gradcheck(model, tabulated, scale):
+    """The stretching kernel's adjoint (the blocks' written out, the lookup's Warp's) matches
+    finite differences, forces and blocks, in every floating-point input: positions, table,
+    the rest-shape weights and the areas."""
+    x = deformed(model, scale, 0.01).requires_grad_(True)
     t = table(model).requires_grad_(True)
     faces, wu, wv, area = stretch_args(model)
-    fn = lambda x, t: stretching_forces(x, faces, wu, wv, area, t, tabulated=tabulated)  # noqa: E731
+    wu, wv, area = (a.clone().requires_grad_(True) for a in (wu, wv, area))
+    fn = lambda x, t, wu, wv, area: stretching_forces(x, faces, wu, wv, area, t, tabulated=tabulated)  # noqa: E731
     # fast_mode checks random projections of the Jacobian (the 30³ grid makes full mode slow)
-    assert torch.autograd.gradcheck(fn, (x, t), eps=1e-7, atol=1e-5, rtol=1e-6, fast_mode=tabulated)
+    assert torch.autograd.gradcheck(fn, (x, t, wu, wv, area), eps=1e-7, atol=1e-5, rtol=1e-6, fast_mode=tabulated)
 
 
 def bend_args(model):
@@ -117,12 +121,13 @@ def test_dihedral_angle_of_a_right_angle_fold():
 
 
 def test_bending_kernel_gradcheck(model):
-    """The bending kernel's adjoint matches finite differences in x and the table."""
+    """The bending kernel's adjoint (the blocks' written out, the angle's and lookup's Warp's)
+    matches finite differences in x, the table and the rest lengths, areas and angles."""
     x = deformed(model, 1.0, 0.02).requires_grad_(True)
     hinges, length, area, angle, row, tab = bend_args(model)
-    tab = tab.clone().requires_grad_(True)
-    fn = lambda x, t: bending_forces(x, hinges, length, area, angle, row, t)  # noqa: E731
-    assert torch.autograd.gradcheck(fn, (x, tab), eps=1e-7, atol=1e-9, rtol=1e-6)
+    tab, length, area, angle = (a.clone().requires_grad_(True) for a in (tab, length, area, angle))
+    fn = lambda x, t, length, area, angle: bending_forces(x, hinges, length, area, angle, row, t)  # noqa: E731
+    assert torch.autograd.gradcheck(fn, (x, tab, length, area, angle), eps=1e-7, atol=1e-9, rtol=1e-6)
 
 
 def wind_inputs(model, seed=3):
