@@ -3,8 +3,10 @@
 A force term is a Warp kernel that reads per-element inputs (positions, rest data, material
 tables) and writes per-element outputs (forces, matrix blocks). ``element_kernel_apply`` runs it
 as a ``torch.autograd.Function``: the forward launches the kernel, the backward launches Warp's
-generated adjoint of the same kernel, so every output (forces *and* matrix blocks) is
-differentiated exactly with respect to every floating-point input.
+adjoint of the same kernel, so every output (forces *and* matrix blocks) is differentiated
+exactly with respect to every floating-point input. The adjoint is Warp's generated one, except
+for functions that register their own with ``wp.func_grad`` (the stretching and bending blocks:
+the generated adjoint of their unrolled block loops costs 4–9× their forward).
 """
 
 from __future__ import annotations
