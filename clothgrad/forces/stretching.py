@@ -117,11 +117,11 @@ def _kernels(dtype: torch.dtype) -> tuple[ElementKernel, ElementKernel]:
                 )
                 jac[9 * f + 3 * a + b] = -area * h
 
-    # Warp's generated adjoint of the nine unrolled blocks above costs ~9× their forward (every
-    # temporary of the unrolled loops gets an adjoint), so the adjoint is written out: with
-    # Φ_a = −A ∂L/∂f_a and G_ab = ∂L/∂J_ab, the forces' and blocks' pullbacks to k, x_u, x_v,
-    # the weights and the area, through the sums S_uu = Σ wu_a wu_b G_ab, S_vv, S_uv
-    # (wu_a wv_b), S_vu (wv_a wu_b), and per vertex a the row and column sums of G by the weights.
+    # Warp's generated adjoint of the nine unrolled blocks above costs ~9× the kernel's forward
+    # (every temporary of the unrolled loops gets an adjoint), so the adjoint is written out:
+    # with φ_a = ∂L/∂f_a and G_ab = ∂L/∂J_ab, the pullbacks to k, x_u, x_v, the weights and the
+    # area go through the sums S_uu = Σ wu_a wu_b G_ab, S_vv (wv_a wv_b), S_uv (wu_a wv_b),
+    # S_vu (wv_a wu_b) and, per vertex a, the sums of G's row a and column a by the weights.
     @wp.func_grad(write_element)
     def adjoint_write_element(
         f: int, k: vec4, xu: vec3, xv: vec3, wu: vec3, wv: vec3, area: scalar,
