@@ -159,6 +159,21 @@ def _kernels():
         return may_hit(kind, end, end, thickness)
 
     @wp.func
+    def keep_pair(
+        kind: int, p0: int, p1: int, p2: int, p3: int, x0: wp.array(dtype=wp.vec3d), x1: wp.array(dtype=wp.vec3d),
+        boxes_a: EndBoxes, i: int, boxes_b: EndBoxes, j: int, thickness: wp.float64, prefilter: int,
+        close_thickness: wp.float64, first: int, second: int, capacity: int, close_capacity: int,
+        count: wp.array(dtype=wp.int32), pairs: wp.array2d(dtype=wp.int32), close_pairs: wp.array2d(dtype=wp.int32),
+    ):
+        # records (first, second) in list 0 unless the prefilter (when on) rules the motion out,
+        # and in list 1 when close_thickness >= 0 and the pair may be that close at the end
+        if prefilter == 0 or pair_may_hit(kind, p0, p1, p2, p3, x0, x1, boxes_a, i, boxes_b, j, thickness):
+            record(0, first, second, capacity, count, pairs)
+        if close_thickness >= wp.float64(0.0):
+            if pair_close_at_end(kind, p0, p1, p2, p3, x1, boxes_a, i, boxes_b, j, close_thickness):
+                record(1, first, second, close_capacity, count, close_pairs)
+
+    @wp.func
     def keep_vertex_face(
         vertex: int, face: int, faces: wp.array2d(dtype=wp.int32), x0: wp.array(dtype=wp.vec3d),
         x1: wp.array(dtype=wp.vec3d), vertex_boxes: EndBoxes, face_boxes: EndBoxes, thickness: wp.float64,
@@ -174,15 +189,10 @@ def _kernels():
             return
         if vertex >= cloth_vertex_count and a >= cloth_vertex_count:
             return
-        if prefilter == 0 or pair_may_hit(
-            VERTEX_FACE, vertex, a, b, c, x0, x1, vertex_boxes, vertex, face_boxes, face, thickness,
-        ):
-            record(0, vertex, face, capacity, count, pairs)
-        if close_thickness >= wp.float64(0.0):
-            if pair_close_at_end(
-                VERTEX_FACE, vertex, a, b, c, x1, vertex_boxes, vertex, face_boxes, face, close_thickness,
-            ):
-                record(1, vertex, face, close_capacity, count, close_pairs)
+        keep_pair(
+            VERTEX_FACE, vertex, a, b, c, x0, x1, vertex_boxes, vertex, face_boxes, face, thickness, prefilter,
+            close_thickness, vertex, face, capacity, close_capacity, count, pairs, close_pairs,
+        )
 
     @wp.kernel(module="unique", enable_backward=False)
     def vertex_face_by_vertex(
@@ -243,17 +253,11 @@ def _kernels():
             b1 = edges[other, 1]
             if a0 == b0 or a0 == b1 or a1 == b0 or a1 == b1:
                 continue
-            first = wp.min(edge, other)
-            second = wp.max(edge, other)
-            if prefilter == 0 or pair_may_hit(
-                EDGE_EDGE, a0, a1, b0, b1, x0, x1, edge_boxes, edge, edge_boxes, other, thickness,
-            ):
-                record(0, first, second, capacity, count, pairs)
-            if close_thickness >= wp.float64(0.0):
-                if pair_close_at_end(
-                    EDGE_EDGE, a0, a1, b0, b1, x1, edge_boxes, edge, edge_boxes, other, close_thickness,
-                ):
-                    record(1, first, second, close_capacity, count, close_pairs)
+            keep_pair(
+                EDGE_EDGE, a0, a1, b0, b1, x0, x1, edge_boxes, edge, edge_boxes, other, thickness, prefilter,
+                close_thickness, wp.min(edge, other), wp.max(edge, other), capacity, close_capacity, count, pairs,
+                close_pairs,
+            )
 
     @wp.kernel(module="unique")
     def edge_face_candidates(
