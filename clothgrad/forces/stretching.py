@@ -148,12 +148,12 @@ def _kernels(dtype: torch.dtype) -> tuple[ElementKernel, ElementKernel]:
         adj_wu = vec3()
         adj_wv = vec3()
         adj_area = zero
+        along_u = s00 * xu + k[3] * g01 * xv
+        along_v = s11 * xv + k[3] * g01 * xu
         for a in range(3):
             phi = adj_force[3 * f + a]
             pu += wu[a] * phi
             pv += wv[a] * phi
-            along_u = s00 * xu + k[3] * g01 * xv
-            along_v = s11 * xv + k[3] * g01 * xu
             adj_wu[a] = -area * wp.dot(phi, along_u)
             adj_wv[a] = -area * wp.dot(phi, along_v)
             adj_area -= wp.dot(phi, wu[a] * along_u + wv[a] * along_v)
@@ -176,15 +176,16 @@ def _kernels(dtype: torch.dtype) -> tuple[ElementKernel, ElementKernel]:
         shear = zero  # Σ_ab s_aᵀ G_ab s_b with s_a = wu_a xv + wv_a xu
         shear_u = vec3()  # ∂shear/∂xu
         shear_v = vec3()
+        s = wp.matrix_from_rows(wu[0] * xv + wv[0] * xu, wu[1] * xv + wv[1] * xu, wu[2] * xv + wv[2] * xu)
         for a in range(3):
-            s_a = wu[a] * xv + wv[a] * xu
+            s_a = s[a]
             m1 = mat33()  # Σ_b wu_b G_ab
             n1 = mat33()  # Σ_b wv_b G_ab
             m2 = mat33()  # Σ_b wu_b G_ba
             n2 = mat33()  # Σ_b wv_b G_ba
             t = vec3()  # ∂shear/∂s_a = Σ_b G_ab s_b + G_baᵀ s_b
             for b in range(3):
-                s_b = wu[b] * xv + wv[b] * xu
+                s_b = s[b]
                 g_ab = adj_jac[9 * f + 3 * a + b]
                 g_ba = adj_jac[9 * f + 3 * b + a]
                 m1 += wu[b] * g_ab
