@@ -7,6 +7,7 @@ Runs are ``--quick``-sized: horizons of a few frames of the 289-vertex wind scen
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -297,3 +298,30 @@ def test_adam_starts_a_longer_horizon_from_the_last_ones_best_point_after_a_cata
         horizons = [entry["horizon"] for entry in run.history]
         assert horizons[:7] == [1] * 7 and horizons[7] == 2
         assert (run.history[7]["density"] == run.history[3]["density"]) == restarts  # the best of horizon 1
+
+
+def _theta_of(loss: _QuadraticLoss, entry: dict) -> torch.Tensor:
+    """``θ`` [40] of a history entry's material."""
+    params = dataclasses.replace(
+        loss.material.initial, density=torch.tensor(entry["density"], dtype=torch.float64),
+        stretching=torch.tensor(entry["stretching"], dtype=torch.float64),
+        bending=torch.tensor(entry["bending"], dtype=torch.float64),
+    )
+    return loss.material.theta(params)
+
+
+@pytest.mark.parametrize("frames_input", [1, 2])
+def test_adam_takes_shorter_steps_once_the_horizon_covers_all_input_frames(frames_input):
+    """Adam's first step moves every entry of θ by its step size: 0.05 on a shorter horizon,
+    0.05 × adam_final_lr_factor once the horizon covers all input frames, whether it grew
+    there (after the first iteration: the loss is below the threshold) or started there."""
+    settings = EstimationSettings(frames_input=frames_input, max_iterations=3, adam_learning_rate=0.05,
+                                  adam_final_lr_factor=0.2, loss_threshold=1.0)
+    loss = _QuadraticLoss()
+    run = estimate_adam(loss, settings)
+    assert [entry["horizon"] for entry in run.history] == [1, frames_input, frames_input]
+    first_step = _theta_of(loss, run.history[1]) - _theta_of(loss, run.history[0])
+    # rtol: Adam's ε = 1e-8 against the smallest entry's gradient, 4.7e-4 loss units
+    torch.testing.assert_close(first_step.abs(), torch.full((40,), 0.01, dtype=torch.float64), rtol=1e-4, atol=0)
+    with pytest.raises(ValueError, match="adam_final_lr_factor"):
+        EstimationSettings(adam_final_lr_factor=0.0)

@@ -53,6 +53,8 @@ class EstimationSettings:
             learning rate (in units of θ per loss unit).
         adam_learning_rate: Adam's step size (in units of θ); ``lr_decrease`` cuts it after a
             failed step.
+        adam_final_lr_factor: Adam's step size is multiplied by this once the horizon covers all
+            input frames (the refinement of the final loss).
         lbfgs_learning_rate, lbfgs_history, lbfgs_line_search, fd_step: L-BFGS with a strong-Wolfe
             line search of at most ``lbfgs_line_search`` further loss evaluations per iteration,
             on central differences with step ``fd_step`` in θ (a relative step of the parameter).
@@ -72,6 +74,7 @@ class EstimationSettings:
     lr_increase: float = 1.1
     lr_decrease: float = 0.5
     adam_learning_rate: float = 0.05
+    adam_final_lr_factor: float = 0.2
     lbfgs_learning_rate: float = 1.0
     lbfgs_history: int = 10
     lbfgs_line_search: int = 5
@@ -89,6 +92,10 @@ class EstimationSettings:
                      "lbfgs_learning_rate", "fd_step"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"EstimationSettings.{name} must be > 0, got {getattr(self, name)!r}")
+        if not 0 < self.adam_final_lr_factor <= 1:
+            raise ValueError(
+                f"EstimationSettings.adam_final_lr_factor must be in (0, 1], got {self.adam_final_lr_factor!r}"
+            )
         if not 0 <= self.momentum < 1:
             raise ValueError(f"EstimationSettings.momentum must be in [0, 1), got {self.momentum!r}")
         if not 0 <= self.plateau_decrease < 1:
@@ -214,7 +221,11 @@ def estimate_adam(loss: HorizonLoss, settings: EstimationSettings, progress: Pro
     steps: on the full horizon Adam often wanders to 10–1,600 times its best loss and comes back
     lower, and runs that went back to their best points instead ended worse, navy-sparkle-sweat
     at 5–11 % in three of three); the estimate is the point of lowest loss on the last horizon
-    reached (a longer horizon is a new loss). Two rules send the iterate back to an earlier
+    reached (a longer horizon is a new loss). Once the horizon covers all input frames the step
+    size is cut by ``adam_final_lr_factor`` (0.2): the full horizon's loss has valleys narrower
+    than the 5 % steps that serve the short horizons (arcsim navy-sparkle-sweat left a 1.3e-4 m²
+    point for 4.5e-2 m² in 18 such steps, the density moving 7 % a step; with 1 % steps it
+    reached 4e-5 m² on the same rounding, 2.6e-5 on another). Two rules send the iterate back to an earlier
     point, each dropping Adam's momentum (its first moment; the second, the per-entry scale, is
     kept, so the next step is a short one along the gradient there, not a fresh Adam's step of
     the full step size in every entry):
@@ -231,8 +242,9 @@ def estimate_adam(loss: HorizonLoss, settings: EstimationSettings, progress: Pro
       never came back.
     """
     theta = loss.material.zeros().requires_grad_(True)
-    optimizer = torch.optim.Adam([theta], lr=settings.adam_learning_rate)
     schedule = _Schedule(settings)
+    final_factor = settings.adam_final_lr_factor
+    optimizer = torch.optim.Adam([theta], lr=settings.adam_learning_rate * (final_factor if schedule.final else 1.0))
     run = EstimationRun(theta=theta)
     best: _Point | None = None  # of the current horizon
     last_good: _Point | None = None
@@ -265,6 +277,9 @@ def estimate_adam(loss: HorizonLoss, settings: EstimationSettings, progress: Pro
             for group in optimizer.param_groups:
                 group["lr"] *= settings.lr_decrease
         if schedule.horizon != horizon:
+            if schedule.final:
+                for group in optimizer.param_groups:
+                    group["lr"] *= final_factor
             start = best if best is not None else last_good  # no best: only failed steps on this horizon
             if failed or current > CATASTROPHIC_RISE * start.loss:
                 _go_back(optimizer, theta, start, step=False)  # the longer horizon is evaluated there
@@ -412,11 +427,16 @@ class _Schedule:
         self.horizon = 1
         self.losses: list[float] = []
 
+    @property
+    def final(self) -> bool:
+        """Whether the horizon covers all input frames."""
+        return self.horizon == self.settings.frames_input
+
     def update(self, value: float, run: EstimationRun, loss: HorizonLoss) -> bool:
         """Account for one iteration's loss [m²]; returns whether to stop (``run.stop_reason`` set)."""
         s = self.settings
         self.losses.append(value)
-        final = self.horizon == s.frames_input
+        final = self.final
         if final and value < s.loss_tolerance:
             run.stop_reason = f"loss below {s.loss_tolerance:g} m² on all input frames"
         elif len(run.history) >= s.max_iterations:
