@@ -310,18 +310,18 @@ def _theta_of(loss: _QuadraticLoss, entry: dict) -> torch.Tensor:
     return loss.material.theta(params)
 
 
-@pytest.mark.parametrize("frames_input", [1, 2])
-def test_adam_takes_shorter_steps_once_the_horizon_covers_all_input_frames(frames_input):
-    """Adam's first step moves every entry of θ by its step size: 0.05 on a shorter horizon,
-    0.05 × adam_final_lr_factor once the horizon covers all input frames, whether it grew
-    there (after the first iteration: the loss is below the threshold) or started there."""
+@pytest.mark.parametrize(("frames_input", "final_factor", "step"), [(1, 0.2, 0.01), (2, 0.2, 0.01), (2, 1.0, 0.05)])
+def test_adam_takes_shorter_steps_once_the_horizon_covers_all_input_frames(frames_input, final_factor, step):
+    """Adam's first step moves every entry of θ by its step size: 0.05 × adam_final_lr_factor
+    once the horizon covers all input frames, whether it grew there (after the first
+    iteration: the loss is below the threshold) or started there; 0.05 with the factor 1."""
     settings = EstimationSettings(frames_input=frames_input, max_iterations=3, adam_learning_rate=0.05,
-                                  adam_final_lr_factor=0.2, loss_threshold=1.0)
+                                  adam_final_lr_factor=final_factor, loss_threshold=1.0)
     loss = _QuadraticLoss()
     run = estimate_adam(loss, settings)
     assert [entry["horizon"] for entry in run.history] == [1, frames_input, frames_input]
     first_step = _theta_of(loss, run.history[1]) - _theta_of(loss, run.history[0])
     # rtol: Adam's ε = 1e-8 against the smallest entry's gradient, 4.7e-4 loss units
-    torch.testing.assert_close(first_step.abs(), torch.full((40,), 0.01, dtype=torch.float64), rtol=1e-4, atol=0)
+    torch.testing.assert_close(first_step.abs(), torch.full((40,), step, dtype=torch.float64), rtol=1e-4, atol=0)
     with pytest.raises(ValueError, match="adam_final_lr_factor"):
         EstimationSettings(adam_final_lr_factor=0.0)

@@ -225,8 +225,8 @@ def estimate_adam(loss: HorizonLoss, settings: EstimationSettings, progress: Pro
     size is cut by ``adam_final_lr_factor`` (0.2): the full horizon's loss has valleys narrower
     than the 5 % steps that serve the short horizons (arcsim navy-sparkle-sweat left a 1.3e-4 m²
     point for 4.5e-2 m² in 18 such steps, the density moving 7 % a step; with 1 % steps it
-    reached 4e-5 m² on the same rounding, 2.6e-5 on another). Two rules send the iterate back to an earlier
-    point, each dropping Adam's momentum (its first moment; the second, the per-entry scale, is
+    reached 4e-5 m² on the same rounding, 2.6e-5 on another). Two rules send the iterate back
+    to an earlier point, each dropping Adam's momentum (its first moment; the second, the per-entry scale, is
     kept, so the next step is a short one along the gradient there, not a fresh Adam's step of
     the full step size in every entry):
 
