@@ -323,5 +323,9 @@ def test_adam_takes_shorter_steps_once_the_horizon_covers_all_input_frames(frame
     first_step = _theta_of(loss, run.history[1]) - _theta_of(loss, run.history[0])
     # rtol: Adam's ε = 1e-8 against the smallest entry's gradient, 4.7e-4 loss units
     torch.testing.assert_close(first_step.abs(), torch.full((40,), step, dtype=torch.float64), rtol=1e-4, atol=0)
-    with pytest.raises(ValueError, match="adam_final_lr_factor"):
-        EstimationSettings(adam_final_lr_factor=0.0)
+
+
+@pytest.mark.parametrize("factor", [0.0, -0.2, 1.5])
+def test_adam_final_lr_factor_outside_0_1_is_an_error(factor):
+    with pytest.raises(ValueError, match=r"adam_final_lr_factor must be in \(0, 1\]"):
+        EstimationSettings(adam_final_lr_factor=factor)
