@@ -75,6 +75,7 @@ from clothgrad.response.qp import (
     zone_gradients,
 )
 from clothgrad.solver.cholesky import CholeskyPattern, cholesky_solve
+from clothgrad.solver.patterns import unique_inverse
 
 SPARSE_MAX_ITERATIONS = 100
 """Default cap on interior-point iterations (the pyramid's zones need 21–26)."""
@@ -275,7 +276,7 @@ class _NormalMatrix:
             (block_of[:, block_first] * blocks + block_of[:, block_second])[block_pair_valid],
             np.arange(blocks) * (blocks + 1),  # every diagonal block, for W's diagonal
         ])
-        unique, target = _unique_inverse(keys)
+        unique, target = unique_inverse(keys)
         block_pair = np.zeros(block_pair_valid.shape, dtype=np.int64)  # 0 where no pair (masked below)
         block_pair[block_pair_valid] = target[: keys.size - blocks]
         # a block (A, B) holds b² entries, a diagonal one (A, A) its b (b + 1) / 2 lower ones
@@ -333,20 +334,6 @@ def _block_size(G: sp.csr_matrix) -> int:
     triples = G.indices.reshape(-1, 3)
     aligned = np.all(triples[:, 0] % 3 == 0) and np.all(triples[:, 1:] == triples[:, :1] + np.arange(1, 3))
     return 3 if aligned else 1
-
-
-def _unique_inverse(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``np.unique(keys, return_inverse=True)`` for nonnegative int64 keys, by one plain sort of
-    keys and positions packed into int64 where both fit (1.7 times faster on 1.3M keys)."""
-    position_bits = max(int(keys.size - 1).bit_length(), 1)
-    if keys.size == 0 or int(keys.max()).bit_length() + position_bits > 62:
-        return np.unique(keys, return_inverse=True)
-    packed = np.sort((keys << position_bits) | np.arange(keys.size))
-    sorted_keys, order = packed >> position_bits, packed & ((1 << position_bits) - 1)
-    first = np.concatenate([[True], sorted_keys[1:] != sorted_keys[:-1]])
-    inverse = np.empty(keys.size, dtype=np.int64)
-    inverse[order] = np.cumsum(first) - 1
-    return sorted_keys[first], inverse
 
 
 def _interior_point(

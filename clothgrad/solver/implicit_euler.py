@@ -169,17 +169,11 @@ class _ContactTerms:
         self.free = self.vertices < model.vertex_count
         self.mu = torch.where(self.free.all(1), scene.friction, scene.obstacle_friction).to(x.dtype)
         self.has_friction = bool((self.mu > 0).any())
-        both = self.free[:, :, None] & self.free[:, None, :]
-        keys = self.vertices[:, :, None] * model.vertex_count + self.vertices[:, None, :]
         patterns = inputs.contact_pattern
         if patterns is None:
             patterns = GrowingPattern(PatternCache(model.pattern))
-        self.pattern, self.static_index, located = patterns.locate(keys[both])
-        self.slots = (
-            torch.full(keys.shape, self.pattern.block_count, dtype=torch.int64, device=x.device)
-            .masked_scatter(both, located)
-            .reshape(-1)
-        )
+        self.pattern, self.static_index, slots = patterns.locate(self.vertices, self.free)
+        self.slots = slots.reshape(-1)
 
     def _summed(self, blocks: torch.Tensor, factor: float) -> torch.Tensor:
         """``factor ×`` the pairs' blocks [P, 4, 4, 3, 3] summed onto the pattern, [B, 3, 3]."""

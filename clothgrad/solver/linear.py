@@ -226,24 +226,24 @@ class _Analysis:
         vertex_count = pattern.vertex_count
         self.pattern = pattern
         keys = block_keys(pattern)
+        # the mirror (c, r) of each block (r, c)
         rows, cols = pattern.rows.numpy(), pattern.cols.numpy()
-        # scalar entries (3 r + i, 3 c + j) of the lower triangle: all of a block below the
-        # diagonal, i >= j of a diagonal block
-        i, j = np.divmod(np.arange(9), 3)
-        block = np.repeat(np.arange(keys.size), 9)
-        i, j = np.tile(i, keys.size), np.tile(j, keys.size)
-        scalar_row, scalar_col = 3 * rows[block] + i, 3 * cols[block] + j
-        lower = scalar_row >= scalar_col
-        block, i, j = block[lower], i[lower], j[lower]
-        # position of each lower entry in the flattened blocks, and of its mirror (c, r)ᵀ
-        mirror_key = cols[block] * vertex_count + rows[block]
+        mirror_key = cols * vertex_count + rows
         mirror_block = np.minimum(np.searchsorted(keys, mirror_key), keys.size - 1)
         if np.any(keys[mirror_block] != mirror_key):
             raise ValueError("the block pattern is not structurally symmetric")
+        # scalar entries of the lower triangle, read off the pattern's CSC structure; each
+        # one's position 9 b + 3 i + j in the flattened blocks, and that of its mirror
+        scalar_col = np.repeat(np.arange(3 * vertex_count), np.diff(pattern.csc_indptr))
+        scalar_row = pattern.csc_indices.astype(np.int64)
+        lower = scalar_row >= scalar_col
+        flat = pattern.csc_order[lower]
+        block, within = np.divmod(flat, 9)
+        i, j = np.divmod(within, 3)
         self.cholesky = CholeskyPattern(scalar_row[lower], scalar_col[lower], 3 * vertex_count)
         order = self.cholesky.order
-        self.lower_order = (9 * block + 3 * i + j)[order]
-        self.upper_order = (9 * mirror_block + 3 * j + i)[order]
+        self.lower_order = flat[order]
+        self.upper_order = (9 * mirror_block[block] + 3 * j + i)[order]
         self._free: list = []
         self._idle = idle
         self._factor_bytes = int(8.0 * _FILL_ESTIMATE * order.size)

@@ -13,6 +13,11 @@ analysis, same bits).
 
 Measured on the crumpled 64 × 64 pyramid (100k proximity pairs, 1.8M pair blocks falling onto
 92k distinct blocks): looking the blocks up in the kept pattern replaces sorting them each step.
+Only the distinct blocks above the diagonal are looked up (the pattern is symmetric, and the
+diagonal blocks are static): ~47k keys instead of 1.8M, found from one sort of the pairs' ~700k
+upper keys (``unique_inverse``); the rest are read off per-pattern tables of each block's mirror
+and each vertex's diagonal block. On the pyramid's steps 2–3 (105k–123k pairs) that takes
+the lookup from 0.43–0.51 s to ~0.05 s a step, with the same blocks.
 """
 
 from __future__ import annotations
@@ -46,19 +51,36 @@ class PatternCache:
         self.static_keys = block_keys(static)
         self._known: dict[bytes, tuple[BlockPattern, torch.Tensor]] = {}
 
-    def get(self, keys: np.ndarray) -> tuple[BlockPattern, torch.Tensor]:
+    def get(self, keys: np.ndarray) -> "_KnownPattern":
         """The pattern of the sorted block keys ``keys`` (``row · V + col``, int64 [B], a
-        superset of the static ones) and the index in it of every static block [B_static]."""
+        symmetric superset of the static ones) with its lookup tables."""
         name = keys.tobytes()
         known = self._known.pop(name, None)
         if known is None:
-            vertex_count = self.static.vertex_count
-            pattern, _ = BlockPattern.from_pairs(keys // vertex_count, keys % vertex_count, vertex_count)
-            known = pattern, torch.as_tensor(np.searchsorted(keys, self.static_keys))
+            known = _KnownPattern(keys, self.static, self.static_keys)
         self._known[name] = known  # most recently used last
         while len(self._known) > _PATTERNS_KEPT:
             self._known.pop(next(iter(self._known)))
         return known
+
+
+class _KnownPattern:
+    """A pattern of a ``PatternCache`` and its lookup tables.
+
+    Attributes:
+        pattern: The block pattern of the sorted keys.
+        static_index: The index in it of every static block, int64 [B_static].
+        mirror: The index of the mirror (col, row) of every block, and B for B, int64 [B + 1].
+        diagonal: The index of every vertex's diagonal block, int64 [V].
+    """
+
+    def __init__(self, keys: np.ndarray, static: BlockPattern, static_keys: np.ndarray):
+        vertex_count = static.vertex_count
+        self.pattern, _ = BlockPattern.from_pairs(keys // vertex_count, keys % vertex_count, vertex_count)
+        self.static_index = torch.as_tensor(np.searchsorted(keys, static_keys))
+        mirror = np.searchsorted(keys, (keys % vertex_count) * vertex_count + keys // vertex_count)
+        self.mirror = np.append(mirror, keys.size)
+        self.diagonal = np.searchsorted(keys, np.arange(vertex_count) * (vertex_count + 1))
 
 
 class GrowingPattern:
@@ -73,28 +95,79 @@ class GrowingPattern:
         self._cache = cache
         self._use(cache.static_keys)
 
-    def locate(self, keys: torch.Tensor) -> tuple[BlockPattern, torch.Tensor, torch.Tensor]:
-        """The pattern for a step whose contacts add the blocks ``keys`` (``row · V + col``, int64 [N],
-        repeats allowed).
+    def locate(self, vertices: torch.Tensor, free: torch.Tensor) -> tuple[BlockPattern, torch.Tensor, torch.Tensor]:
+        """The pattern for a step whose contacts couple the vertices of each contact.
+
+        Args:
+            vertices: The vertices of each contact, int64 [P, k] (distinct within a contact).
+            free: Which of them have blocks (cloth vertices), bool [P, k].
 
         Returns:
-            The pattern, the index in it of every static block [B] and of every key [N].
+            The pattern (B blocks), the index in it of every static block [B_static], and the
+            block of every vertex pair of every contact, int64 [P, k, k]: that of
+            ``(vertices[p, a], vertices[p, b])`` where both are free, else B.
         """
-        host = keys.cpu().numpy()
-        position = np.minimum(np.searchsorted(self._keys, host), self._keys.size - 1)
-        missing = self._keys[position] != host
-        if np.any(missing):
-            step_keys = np.unique(host)
-            grown = np.union1d(self._keys, step_keys)
-            needed = np.union1d(self._cache.static_keys, step_keys)
+        count, k = vertices.shape
+        vertex_count = self._cache.static.vertex_count
+        host, host_free = vertices.cpu().numpy(), free.cpu().numpy()
+        first, second = np.triu_indices(k, 1)
+        a, b = host[:, first], host[:, second]
+        coupled = host_free[:, first] & host_free[:, second]
+        ascending = a < b
+        upper = np.minimum(a, b) * vertex_count + np.maximum(a, b)
+        step_upper, inverse = unique_inverse(upper[coupled])
+        position = np.minimum(np.searchsorted(self._keys, step_upper), self._keys.size - 1)
+        if np.any(self._keys[position] != step_upper):
+            step_keys = _union(step_upper, (step_upper % vertex_count) * vertex_count + step_upper // vertex_count)
+            grown = _union(self._keys, step_keys)
+            needed = _union(self._cache.static_keys, step_keys)
             self._use(grown if grown.size <= _GROWTH_LIMIT * needed.size else needed)
-            position = np.searchsorted(self._keys, host)
-        device = keys.device
-        return self.pattern, self._static_index.to(device), torch.as_tensor(position, device=device)
+            position = np.searchsorted(self._keys, step_upper)
+        known = self._known
+        none = known.pattern.block_count
+        upper_slot = np.full(coupled.shape, none, dtype=np.int64)
+        upper_slot[coupled] = position[inverse]
+        lower_slot = known.mirror[upper_slot]
+        slots = np.empty((count, k, k), dtype=np.int64)
+        slots[:, first, second] = np.where(ascending, upper_slot, lower_slot)
+        slots[:, second, first] = np.where(ascending, lower_slot, upper_slot)
+        slots[:, np.arange(k), np.arange(k)] = np.where(host_free, known.diagonal[np.where(host_free, host, 0)], none)
+        device = vertices.device
+        return known.pattern, known.static_index.to(device), torch.as_tensor(slots, device=device)
 
     def _use(self, keys: np.ndarray) -> None:
         self._keys = keys
-        self.pattern, self._static_index = self._cache.get(keys)
+        self._known = self._cache.get(keys)
+
+    @property
+    def pattern(self) -> BlockPattern:
+        """The pattern of the last ``locate`` (the static one before any)."""
+        return self._known.pattern
+
+
+def _union(first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """The sorted distinct keys of two int64 arrays (``np.union1d`` by a plain sort: its
+    hash-based ``unique`` took 18 ms for 200k keys, the sort 3 ms)."""
+    keys = np.concatenate([first, second])
+    keys.sort()
+    distinct = np.ones(keys.size, dtype=bool)
+    distinct[1:] = keys[1:] != keys[:-1]
+    return keys[distinct]
+
+
+def unique_inverse(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(keys, return_inverse=True)`` for nonnegative int64 keys [N], by one plain sort
+    of keys and positions packed into int64 where both fit (1.7 times faster on 1.3M keys)."""
+    position_bits = max(int(keys.size - 1).bit_length(), 1)
+    if keys.size == 0 or int(keys.max()).bit_length() + position_bits > 62:
+        unique, inverse = np.unique(keys, return_inverse=True)
+        return unique, inverse.reshape(-1)
+    packed = np.sort((keys << position_bits) | np.arange(keys.size))
+    sorted_keys, order = packed >> position_bits, packed & ((1 << position_bits) - 1)
+    first = np.concatenate([[True], sorted_keys[1:] != sorted_keys[:-1]])
+    inverse = np.empty(keys.size, dtype=np.int64)
+    inverse[order] = np.cumsum(first) - 1
+    return sorted_keys[first], inverse
 
 
 def block_keys(pattern: BlockPattern) -> np.ndarray:

@@ -184,17 +184,6 @@ def test_iteration_cap_raises_qperror():
     assert not failure.value.infeasible
 
 
-@pytest.mark.parametrize("high", [50, 2**40, 2**61])
-def test_unique_inverse_matches_numpy(high):
-    """The packed-sort unique used for the normal matrix's pattern equals ``np.unique`` with
-    ``return_inverse`` (repeated keys; keys too wide to pack take numpy's path)."""
-    keys = np.random.default_rng(high % 97).integers(0, high, 5000)
-    unique, inverse = sparse_qp._unique_inverse(keys)
-    expected_unique, expected_inverse = np.unique(keys, return_inverse=True)
-    np.testing.assert_array_equal(unique, expected_unique)
-    np.testing.assert_array_equal(inverse, expected_inverse)
-
-
 def _vertex_rows(m: int, vertices: int, seed: int) -> sp.csr_matrix:
     """A zone-like G [m, 3 · vertices]: each row holds all three coordinates of 1–4 distinct
     vertices (some values exactly 0, stored, as a normal with a zero component gives)."""

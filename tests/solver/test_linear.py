@@ -148,6 +148,13 @@ def test_symbolic_analysis_is_reused_per_pattern():
     assert analysed == [True, False, True, False, False]
 
 
+def contacts(*groups: tuple[int, ...], vertex_count: int = 12) -> tuple[torch.Tensor, torch.Tensor]:
+    """``GrowingPattern.locate``'s arguments for contacts of the given vertices (those
+    ``>= vertex_count`` are not free: obstacle vertices)."""
+    vertices = torch.tensor(groups, dtype=torch.int64)
+    return vertices, vertices < vertex_count
+
+
 def test_contact_pattern_grows_only_for_new_blocks():
     """The pattern with contacts is kept while a step's blocks fall inside it (same object, so
     the same analysis), grows for new blocks, and starts again from the static pattern when it
@@ -155,18 +162,47 @@ def test_contact_pattern_grows_only_for_new_blocks():
     static = chain_pattern(12)
     patterns = GrowingPattern(PatternCache(static))
     n = 12
-    pattern, static_index, index = patterns.locate(torch.tensor([0 * n + 5, 5 * n + 0, 0 * n + 5]))
+    pattern, static_index, slots = patterns.locate(*contacts((0, 5)))
     keys = pattern.rows * n + pattern.cols
-    assert set(keys[index].tolist()) == {5, 60} and keys[static_index].tolist() == (static.rows * n + static.cols).tolist()
-    assert patterns.locate(torch.tensor([5 * n + 0]))[0] is pattern
-    grown = patterns.locate(torch.tensor([1 * n + 7, 7 * n + 1]))[0]
+    assert keys[slots].tolist() == [[[0, 5], [5 * n, 5 * n + 5]]]
+    assert keys[static_index].tolist() == (static.rows * n + static.cols).tolist()
+    assert patterns.locate(*contacts((5, 0)))[0] is pattern
+    grown = patterns.locate(*contacts((1, 7)))[0]
     assert grown is not pattern and grown.block_count == static.block_count + 4
-    # 30 contact blocks, then a step with 10 others: keeping all would make 78 blocks for the
-    # 48 that step needs, so the pattern starts again from the static one
-    off_diagonal = [a * n + b for a in range(n) for b in range(n) if abs(a - b) > 1]
-    assert patterns.locate(torch.tensor(off_diagonal[:30]))[0].block_count == static.block_count + 2 + 30
-    restarted = patterns.locate(torch.tensor(off_diagonal[30:40]))[0]
+    # 15 contacts (two of them known), then 5 others: keeping all would make 74 blocks for the
+    # 44 that step needs, so the pattern starts again from the static one
+    far = [(a, b) for a in range(n) for b in range(a + 2, n)]
+    assert patterns.locate(*contacts(*far[:15]))[0].block_count == static.block_count + 30
+    restarted = patterns.locate(*contacts(*far[15:20]))[0]
     assert restarted.block_count == static.block_count + 10
+
+
+def test_contact_blocks_are_those_of_a_full_lookup():
+    """Every (a, b) of every four-vertex contact gets the block of key ``a · V + b`` in the
+    pattern (above and below the diagonal, on it), and B where a vertex is not free."""
+    n = 12
+    rng = np.random.default_rng(3)
+    groups = [tuple(int(v) for v in rng.choice(n + 3, 4, replace=False)) for _ in range(40)]
+    vertices, free = contacts(*groups)
+    pattern, _, slots = GrowingPattern(PatternCache(chain_pattern(n))).locate(vertices, free)
+    keys = (pattern.rows * n + pattern.cols).numpy()
+    pair_keys = (vertices[:, :, None] * n + vertices[:, None, :]).numpy()
+    both = (free[:, :, None] & free[:, None, :]).numpy()
+    expected = np.where(both, np.searchsorted(keys, pair_keys), pattern.block_count)
+    assert both.any() and not both.all()
+    np.testing.assert_array_equal(slots.numpy(), expected)
+    np.testing.assert_array_equal(keys[slots.numpy()[both]], pair_keys[both])
+
+
+@pytest.mark.parametrize("high", [50, 2**40, 2**61])
+def test_unique_inverse_matches_numpy(high):
+    """The packed-sort unique of block keys equals ``np.unique`` with ``return_inverse``
+    (repeated keys; keys too wide to pack take numpy's path)."""
+    keys = np.random.default_rng(high % 97).integers(0, high, 5000)
+    unique, inverse = patterns.unique_inverse(keys)
+    expected_unique, expected_inverse = np.unique(keys, return_inverse=True)
+    np.testing.assert_array_equal(unique, expected_unique)
+    np.testing.assert_array_equal(inverse, expected_inverse)
 
 
 def test_growing_patterns_sharing_a_cache_meet_the_same_pattern_objects():
@@ -177,13 +213,13 @@ def test_growing_patterns_sharing_a_cache_meet_the_same_pattern_objects():
     n = 12
     cache = PatternCache(static)
     first, second = GrowingPattern(cache), GrowingPattern(cache)
-    pair = torch.tensor([0 * n + 5, 5 * n + 0])
-    grown = first.locate(pair)[0]
-    assert second.locate(pair)[0] is grown
-    assert GrowingPattern(PatternCache(static)).locate(pair)[0] is not grown
+    pair = contacts((0, 5))
+    grown = first.locate(*pair)[0]
+    assert second.locate(*pair)[0] is grown
+    assert GrowingPattern(PatternCache(static)).locate(*pair)[0] is not grown
     for k in range(patterns._PATTERNS_KEPT):
-        GrowingPattern(cache).locate(torch.tensor([(k + 2) * n + (k + 6) % n, ((k + 6) % n) * n + k + 2]))
-    assert GrowingPattern(cache).locate(pair)[0] is not grown
+        GrowingPattern(cache).locate(*contacts((k + 2, (k + 6) % n)))
+    assert GrowingPattern(cache).locate(*pair)[0] is not grown
 
 
 def test_idle_factors_share_one_budget_over_the_analyses(monkeypatch):
