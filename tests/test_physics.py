@@ -145,13 +145,17 @@ def test_a_recorded_rollout_meeting_the_patterns_of_an_earlier_one_analyses_noth
 @pytest.mark.parametrize("dialect", ["diffsim", "arcsim"])
 def test_proximity_pairs_taken_from_the_last_impact_search_give_the_same_bits(dialect, monkeypatch):
     """The wind scene with self-contact: steps whose proximity pairs come out of the previous
-    step's impact search (the response moved nothing) give the trajectory and gradient of a
-    simulator whose every step runs its own proximity broad phase."""
+    step's impact search (searched again only around the vertices the response moved) give the
+    trajectory and gradient of a simulator whose every step runs its own proximity broad phase."""
     from clothgrad.collision.broadphase import BroadPhase
 
     calls = []
-    own = BroadPhase.close_candidates
-    monkeypatch.setattr(BroadPhase, "close_candidates", lambda self, *a: calls.append(1) or own(self, *a))
+    own = BroadPhase._pairs
+    def counted(self, x0, x1, *args, **kwargs):  # records whether this is a full motionless (proximity) search
+        calls.append(kwargs["moved"] is None and x0 is x1)
+        return own(self, x0, x1, *args, **kwargs)
+
+    monkeypatch.setattr(BroadPhase, "_pairs", counted)
     scene = cg.load_scene("wind", material="tango-red-jet-set", dialect=dialect)
     results = []
     for collected in (True, False):
@@ -163,10 +167,10 @@ def test_proximity_pairs_taken_from_the_last_impact_search_give_the_same_bits(di
         params.density.requires_grad_(True)
         xs = sim.rollout(40, params=params)
         (grad,) = torch.autograd.grad(xs[-1].square().sum(), params.density)
-        results.append((xs.detach(), grad, len(calls), sum(sim.stats()["proximity_pairs"])))
+        results.append((xs.detach(), grad, sum(calls), sum(sim.stats()["proximity_pairs"])))
     (xs, grad, own_searches, pairs), (xs_own, grad_own, every_step, pairs_own) = results
     assert pairs > 0 and pairs == pairs_own
-    assert every_step == 40 and 0 < own_searches < every_step
+    assert every_step == 40 and own_searches == 1  # the first step's, before any impact search
     assert torch.equal(xs, xs_own) and torch.equal(grad, grad_own)
 
 

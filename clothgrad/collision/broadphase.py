@@ -47,6 +47,9 @@ _TIME_SLABS = 2
 """Equal sub-intervals of the step whose end boxes the in-traversal separation test reads."""
 _CAPACITY_GROWTH = 2
 """A pair kernel's first output capacity: this many times what the same query found last."""
+_RESEARCHED_SHARE = 0.2
+"""``close_candidates`` searches only around the moved vertices while they are at most this share
+(on the 64 × 64 pyramid: 15 % moved 0.09 s instead of 0.28, 27 % 0.22 s instead of 0.16)."""
 
 
 @wp.struct
@@ -397,6 +400,22 @@ def _element_box_kernel():
     return element_box
 
 
+@lru_cache(maxsize=None)
+def _leaf_order_kernel():
+    @wp.kernel(module="unique", enable_backward=False)
+    def leaf_order(bvh: wp.uint64, order: wp.array(dtype=wp.int32)):
+        # every leaf, in the order a box query meets them (one thread)
+        everything = wp.vec3(3.0e38, 3.0e38, 3.0e38)
+        query = wp.bvh_query_aabb(bvh, -everything, everything)
+        leaf = int(0)
+        count = int(0)
+        while wp.bvh_query_next(query, leaf):
+            order[count] = leaf
+            count += 1
+
+    return leaf_order
+
+
 class _BoxTree:
     """A float32 BVH over boxes that keeps its buffers, so later calls refit instead of rebuild.
 
@@ -411,6 +430,26 @@ class _BoxTree:
         self.lower_array = wp.from_torch(self.lower, dtype=wp.vec3)
         self.upper_array = wp.from_torch(self.upper, dtype=wp.vec3)
         self.bvh: wp.Bvh | None = wp.Bvh(self.lower_array, self.upper_array) if build else None
+        self._leaf_rank: torch.Tensor | None = None
+
+    def leaf_rank(self) -> torch.Tensor:
+        """The place of every box in the order in which box queries meet them, int64 [M].
+
+        A query walks the tree depth first, its children in a fixed order, so any query meets
+        the boxes it overlaps in this order: it depends on the tree's topology alone, which is
+        fixed once the tree is built (found once, by a query that overlaps everything).
+        """
+        if self._leaf_rank is None:
+            count, device = self.lower.shape[0], self.lower.device
+            order = torch.empty(count, dtype=torch.int32, device=device)
+            wp.launch(
+                _leaf_order_kernel(), dim=1, inputs=[self.bvh.id], outputs=[wp.from_torch(order)],
+                device=_warp_device(device),
+            )
+            rank = torch.empty(count, dtype=torch.int64, device=device)
+            rank[order.long()] = torch.arange(count, device=device)
+            self._leaf_rank = rank
+        return self._leaf_rank
 
     def refit(self) -> None:
         """Refit the tree to the current contents of its buffers (build it on the first call)."""
@@ -482,20 +521,59 @@ class BroadPhase:
         impacts = (_sorted_pairs(found[0]), _sorted_pairs(found[1]))
         return impacts if close_thickness is None else (*impacts, found[2], found[3])
 
-    def close_candidates(self, x: torch.Tensor, thickness: float) -> tuple[torch.Tensor, torch.Tensor]:
+    def close_candidates(
+        self, x: torch.Tensor, thickness: float, *,
+        known: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The pairs of ``candidate_pairs(x, x, thickness)`` that may be closer than
         ``thickness`` (the CCD prefilter of a motionless step), in the same order.
 
         Args:
             x: Positions of all (cloth then obstacle) vertices [m], [N, 3].
             thickness: Distance bound [m].
+            known: Optional ``(x_known, vertex_face, edge_edge)``: candidates at positions
+                ``x_known`` that hold every pair of ``close_candidates(x_known, thickness)`` in
+                its order (e.g. the close lists of ``impact_candidates``). Unless more than
+                ``_RESEARCHED_SHARE`` of the vertices moved since, only the pairs with a vertex
+                whose position differs are searched again (``_reused_close_candidates``).
 
         Returns:
             ``(vertex_face [P, 2], edge_edge [Q, 2])`` int64: a superset of the pairs closer than
-            ``thickness``, without the pairs provably farther than ``thickness + 1e-9 · A``.
+            ``thickness``, without the pairs provably farther than ``thickness + 1e-9 · A``; with
+            ``known``, a superset of these, in the same relative order.
         """
         x = x.detach().double().contiguous()
+        if known is not None:
+            moved = (x != known[0]).any(1)
+            if int(moved.sum()) <= _RESEARCHED_SHARE * moved.shape[0]:
+                return self._reused_close_candidates(x, thickness, moved, known[1], known[2])
         return self._pairs(x, x, x, thickness, moved=None, prefilter=True)
+
+    def _reused_close_candidates(
+        self, x: torch.Tensor, thickness: float, moved: torch.Tensor, vertex_face: torch.Tensor, edge_edge: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``close_candidates(x, thickness, known=...)`` from the known candidates of the pairs
+        that did not move and a search for those with a vertex in ``moved`` [N].
+
+        A pair's test reads its own vertices only, so a known pair of unmoved vertices is still
+        a candidate, and one the known list lacks is not. The lists of a full search come in
+        query order (vertex, lower edge), each query's pairs in the order the tree meets its
+        partners (``_BoxTree.leaf_rank``): sorting the merged lists by both restores it.
+        """
+        if not bool(moved.any()):
+            return vertex_face, edge_edge
+        p = self.primitives
+        found_vf, found_ee = self._pairs(x, x, x, thickness, moved=moved, prefilter=True)
+        kept_vf = ~(moved[vertex_face[:, 0]] | moved[p.faces.long()[vertex_face[:, 1]]].any(1))
+        kept_ee = ~moved[p.edges.long()[edge_edge].reshape(-1, 4)].any(1)
+        pairs = []
+        for known_pairs, kept, found, tree in (
+            (vertex_face, kept_vf, found_vf, self._faces.tree), (edge_edge, kept_ee, found_ee, self._edges.tree),
+        ):
+            merged = torch.cat([known_pairs[kept], found])
+            rank = tree.leaf_rank()
+            pairs.append(merged[torch.argsort(merged[:, 0] * rank.shape[0] + rank[merged[:, 1]])])
+        return pairs[0], pairs[1]
 
     def edge_face_pairs(self, x: torch.Tensor) -> torch.Tensor:
         """(edge, face) pairs of all edges and faces whose boxes at positions ``x`` overlap

@@ -69,10 +69,12 @@ class ImpactDetector:
         proximity_thickness: The thickness of the ``close_pairs`` calls that follow impact
             searches (a simulator's repulsion thickness) [m]: a full ``find`` (``moved=None``)
             then also collects, in the same broad-phase traversal, the close candidates at its
-            end positions, and a ``close_pairs`` call at exactly those positions and this
-            thickness starts from them instead of a broad phase of its own (the next step's,
-            when the response moved nothing: on the 289-vertex wind mesh ~1 ms a step). The
-            pairs are the same, in the same order. ``None``: every ``close_pairs`` has its own.
+            end positions, and a ``close_pairs`` call at this thickness starts from them
+            instead of a broad phase of its own, searching again only around the vertices that
+            moved since (the collision response's; ``BroadPhase.close_candidates``): on the
+            289-vertex wind mesh ~1 ms a step, on the crumpled 64 × 64 pyramid 2.4 s → 1.0 s in
+            25 steps. The pairs are the same, in the same order. ``None``: every
+            ``close_pairs`` has its own.
     """
 
     def __init__(self, primitives: PrimitiveSet, *, proximity_thickness: float | None = None):
@@ -130,11 +132,8 @@ class ImpactDetector:
         """
         p = self.primitives
         # the prefilter only drops pairs provably farther apart; the distances below decide
-        stored = self._close_at_end
-        if stored is not None and thickness == self.proximity_thickness and torch.equal(stored[0], x):
-            vertex_face, edge_pairs = stored[1], stored[2]
-        else:
-            vertex_face, edge_pairs = self.broad_phase.close_candidates(x, thickness)
+        stored = self._close_at_end if thickness == self.proximity_thickness else None
+        vertex_face, edge_pairs = self.broad_phase.close_candidates(x, thickness, known=stored)
         faces, edges = p.faces.long(), p.edges.long()
         vf = torch.cat([vertex_face[:, :1], faces[vertex_face[:, 1]]], dim=1)
         ee = torch.cat([edges[edge_pairs[:, 0]], edges[edge_pairs[:, 1]]], dim=1)

@@ -272,6 +272,43 @@ def test_close_candidates_collected_by_an_impact_pass_are_those_of_a_close_query
                                     close_thickness=close_thickness)
 
 
+@pytest.mark.parametrize("case", ["random", "pyramid"])
+def test_close_candidates_reused_after_some_vertices_moved_keep_the_close_pairs_and_their_order(case):
+    """``close_candidates`` with the known candidates of an impact pass, after some vertices
+    moved (a collision response): a superset of the fresh search's candidates with those in the
+    same order, so the pairs closer than the thickness are the same list; with nothing moved,
+    the known lists themselves; with most vertices moved, the fresh search."""
+    primitives, x0, x1 = scene(0) if case == "random" else pyramid_motion()
+    thickness, close_thickness = (0.002, 0.03) if case == "random" else (5e-5, 5e-3)
+    broad = BroadPhase(primitives)
+    broad.close_candidates(x0, close_thickness)  # builds the trees, as a simulator's first step
+    *_, close_vf, close_ee = broad.impact_candidates(x0, x1, thickness, close_thickness=close_thickness)
+    known = (x1.clone(), close_vf, close_ee)
+    unmoved = broad.close_candidates(x1, close_thickness, known=known)
+    assert torch.equal(unmoved[0], close_vf) and torch.equal(unmoved[1], close_ee)
+    faces, edges = primitives.faces.long(), primitives.edges.long()
+    generator = torch.Generator().manual_seed(1)
+    moved_near_pairs = 0
+    for share in (0.05, 0.15, 0.9):
+        moved = torch.rand(x1.shape[0], generator=generator) < share
+        x = x1 + moved[:, None] * 0.3 * close_thickness * torch.randn(x1.shape, generator=generator, dtype=x1.dtype)
+        reused = broad.close_candidates(x, close_thickness, known=known)
+        fresh = broad.close_candidates(x, close_thickness)
+        for candidates, every, vertices_of, distance in (
+            (reused[0], fresh[0], lambda p: torch.cat([p[:, :1], faces[p[:, 1]]], 1),
+             lambda y: point_triangle(y).distance),
+            (reused[1], fresh[1], lambda p: torch.cat([edges[p[:, 0]], edges[p[:, 1]]], 1),
+             lambda y: edge_edge_distance(y).distance),
+        ):
+            rows = {tuple(p): k for k, p in enumerate(candidates.tolist())}
+            positions = [rows[tuple(p)] for p in every.tolist()]
+            assert positions == sorted(positions)
+            near = lambda pairs: pairs[distance(x[vertices_of(pairs)]) < close_thickness]  # noqa: E731
+            moved_near_pairs += int(moved[vertices_of(near(every))].any(1).sum())
+            assert torch.equal(near(candidates), near(every))
+    assert moved_near_pairs > 0
+
+
 def test_detector_finds_exactly_the_brute_force_impacts():
     """ImpactDetector.find (broad phase, prefilter, CCD) reports exactly the pairs, times and
     weights of the full CCD run on every admissible pair."""
