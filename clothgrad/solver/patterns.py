@@ -49,7 +49,7 @@ class PatternCache:
     def __init__(self, static: BlockPattern):
         self.static = static
         self.static_keys = block_keys(static)
-        self._known: dict[bytes, tuple[BlockPattern, torch.Tensor]] = {}
+        self._known: dict[bytes, _KnownPattern] = {}
 
     def get(self, keys: np.ndarray) -> "_KnownPattern":
         """The pattern of the sorted block keys ``keys`` (``row · V + col``, int64 [B], a
