@@ -78,7 +78,7 @@ class _KnownPattern:
         vertex_count = static.vertex_count
         self.pattern, _ = BlockPattern.from_pairs(keys // vertex_count, keys % vertex_count, vertex_count)
         self.static_index = torch.as_tensor(np.searchsorted(keys, static_keys))
-        mirror = np.searchsorted(keys, (keys % vertex_count) * vertex_count + keys // vertex_count)
+        mirror = np.searchsorted(keys, _mirrored(keys, vertex_count))
         self.mirror = np.append(mirror, keys.size)
         self.diagonal = np.searchsorted(keys, np.arange(vertex_count) * (vertex_count + 1))
 
@@ -118,7 +118,7 @@ class GrowingPattern:
         step_upper, inverse = unique_inverse(upper[coupled])
         position = np.minimum(np.searchsorted(self._keys, step_upper), self._keys.size - 1)
         if np.any(self._keys[position] != step_upper):
-            step_keys = _union(step_upper, (step_upper % vertex_count) * vertex_count + step_upper // vertex_count)
+            step_keys = _union(step_upper, _mirrored(step_upper, vertex_count))
             grown = _union(self._keys, step_keys)
             needed = _union(self._cache.static_keys, step_keys)
             self._use(grown if grown.size <= _GROWTH_LIMIT * needed.size else needed)
@@ -143,6 +143,11 @@ class GrowingPattern:
     def pattern(self) -> BlockPattern:
         """The pattern of the last ``locate`` (the static one before any)."""
         return self._known.pattern
+
+
+def _mirrored(keys: np.ndarray, vertex_count: int) -> np.ndarray:
+    """The keys ``col · V + row`` of the blocks with keys ``row · V + col``, int64 [N]."""
+    return (keys % vertex_count) * vertex_count + keys // vertex_count
 
 
 def _union(first: np.ndarray, second: np.ndarray) -> np.ndarray:
