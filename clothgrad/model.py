@@ -114,10 +114,9 @@ class Model:
         pattern: Block pattern of the implicit matrix (faces, hinges, diagonal).
         face_blocks, diagonal_blocks: Pattern block of each face vertex pair / each vertex.
         face_vertex_scatter, hinge_vertex_scatter: Sum per-corner face forces [3F] / hinge forces
-            [4H] into vertices; ``face_block_scatter``, ``hinge_block_scatter`` sum face [9F] /
-            hinge [16H] blocks into the pattern (two sums, not one over a concatenation: at 64²
-            the concatenated blocks are 19 MB copied per step); ``block_row_scatter`` sums over
-            block rows (for mat-vecs).
+            [4H] into vertices; ``block_row_scatter`` sums over block rows (for mat-vecs).
+        face_block_target, hinge_block_target: The pattern block each face block [9F] / hinge
+            block [16H] is added into by the force kernels, int32 (``forces._warp.block_targets``).
         material: The cloth material (all cloths must share one).
         initial_x, initial_v: Initial positions [m] and velocities [m/s], [V, 3].
         obstacle_faces: All obstacles' faces in obstacle vertex numbering, int64 [Fo, 3];
@@ -276,8 +275,8 @@ class Model:
         self.diagonal_blocks = to_device(index[nf + nh :])
         self.face_vertex_scatter = Scatter(to_device(faces.flatten()), v)
         self.hinge_vertex_scatter = Scatter(to_device(hinges.flatten()), v)
-        self.face_block_scatter = Scatter(self.face_blocks, pattern.block_count)
-        self.hinge_block_scatter = Scatter(to_device(index[nf : nf + nh]), pattern.block_count)
+        self.face_block_target = self.face_blocks.to(torch.int32)
+        self.hinge_block_target = to_device(index[nf : nf + nh].astype(np.int32))
         self.block_row_scatter = Scatter(self.block_rows, v)
 
     def extended_pattern(self, rows: torch.Tensor, cols: torch.Tensor) -> tuple[BlockPattern, torch.Tensor, torch.Tensor]:

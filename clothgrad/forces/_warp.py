@@ -1,7 +1,8 @@
 """Glue between Warp element kernels and PyTorch autograd.
 
 A force term is a Warp kernel that reads per-element inputs (positions, rest data, material
-tables) and writes per-element outputs (forces, matrix blocks). ``element_kernel_apply`` runs it
+tables) and writes per-element outputs (forces) or adds them into shared ones (its matrix blocks
+into the blocks of the implicit matrix: ``block_targets``). ``element_kernel_apply`` runs it
 as a ``torch.autograd.Function``: the forward launches the kernel, the backward launches Warp's
 adjoint of the same kernel, so every output (forces *and* matrix blocks) is differentiated
 exactly with respect to every floating-point input. The adjoint is Warp's generated one, except
@@ -62,10 +63,12 @@ class Arg:
         warp_dtype: The Warp element type (e.g. a vec3 type); the tensor's trailing dimensions
             are consumed by it.
         ndim: Number of array dimensions seen by the kernel.
+        summed: For an output: the kernel adds into it (``wp.atomic_add``), so it starts at zero.
     """
 
     warp_dtype: Any
     ndim: int = 1
+    summed: bool = False
 
 
 @dataclass(frozen=True)
@@ -125,11 +128,19 @@ def _launch(spec: ElementKernel, dim: int, inputs: Sequence[Any], outputs: Seque
         wp.launch(spec.kernel, dim=dim, inputs=wp_inputs, outputs=wp_outputs, device=device)
 
 
+def _new_outputs(spec: ElementKernel, shapes: Sequence[tuple[int, ...]], like: torch.Tensor) -> list[torch.Tensor]:
+    """The output tensors of a launch (zeros for the outputs the kernel adds into)."""
+    return [
+        (torch.zeros if arg.summed else torch.empty)(shape, dtype=like.dtype, device=like.device)
+        for shape, arg in zip(shapes, spec.outputs)
+    ]
+
+
 class _ElementKernelFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, spec, dim, output_shapes, *inputs):  # type: ignore[override]
         ref = next(x for x in inputs if isinstance(x, torch.Tensor) and x.is_floating_point())
-        outputs = [torch.empty(s, dtype=ref.dtype, device=ref.device) for s in output_shapes]
+        outputs = _new_outputs(spec, output_shapes, ref)
         _launch(spec, dim, inputs, outputs)
         ctx.spec, ctx.dim, ctx.output_shapes = spec, dim, output_shapes
         ctx.scalars = [None if isinstance(x, torch.Tensor) else x for x in inputs]
@@ -153,9 +164,36 @@ class _ElementKernelFunction(torch.autograd.Function):
             torch.zeros(s, dtype=ref.dtype, device=ref.device) if g is None else g.contiguous()
             for g, s in zip(grad_outputs, ctx.output_shapes)
         ]
-        scratch = [torch.empty(s, dtype=ref.dtype, device=ref.device) for s in ctx.output_shapes]
+        scratch = _new_outputs(ctx.spec, ctx.output_shapes, ref)
         _launch(ctx.spec, ctx.dim, inputs, scratch, adj_inputs=adj_inputs, adj_outputs=adj_outputs)
         return (None, None, None, *adj_inputs)
+
+
+def block_targets(target: torch.Tensor | None, count: int | None, slots: int, device: torch.device) -> tuple[torch.Tensor, int]:
+    """Where an element kernel adds each of its ``slots`` matrix blocks: a block of ``count``.
+
+    Adding into the pattern's blocks inside the kernel replaces a scatter-sum of per-element
+    blocks (at 64² the 195k hinge blocks alone were 4 ms a step forward and 3 ms backward). On the
+    CPU a kernel's elements run in order, so each block is summed in element order, bit for bit
+    as a scatter-sum sorted by element; on CUDA the order of the atomic adds is not fixed.
+
+    Args:
+        target: Block index of each slot, int [slots] in [0, count); ``None``: every slot its own
+            block (the per-element blocks).
+        count: Number of blocks (with ``target``).
+
+    Returns:
+        ``(target int32 [slots], count)``.
+    """
+    if target is None:
+        return torch.arange(slots, dtype=torch.int32, device=device), slots
+    if count is None:
+        raise ValueError("block_targets needs the block count with a target")
+    if target.shape != (slots,):
+        raise ValueError(f"block target must have shape ({slots},), got {tuple(target.shape)}")
+    if slots and (int(target.min()) < 0 or int(target.max()) >= count):
+        raise ValueError(f"block target out of range [0, {count}): {int(target.min())} … {int(target.max())}")
+    return target.to(device=device, dtype=torch.int32).contiguous(), count
 
 
 def element_kernel_apply(

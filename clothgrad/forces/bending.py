@@ -22,7 +22,7 @@ from functools import lru_cache
 import torch
 import warp as wp
 
-from clothgrad.forces._warp import Arg, ElementKernel, element_kernel_apply, warp_types
+from clothgrad.forces._warp import Arg, ElementKernel, block_targets, element_kernel_apply, warp_types
 
 
 @lru_cache(maxsize=None)
@@ -62,20 +62,23 @@ def _kernel(dtype: torch.dtype) -> ElementKernel:
 
     @wp.func
     def write_hinge(
-        h: int, c: scalar, gap: scalar, grads: mat43, force: wp.array(dtype=vec3), jac: wp.array(dtype=mat33)
+        h: int, c: scalar, gap: scalar, grads: mat43, force: wp.array(dtype=vec3), target: wp.array(dtype=wp.int32),
+        jac: wp.array(dtype=mat33),
     ):
-        """Forces ``−c (θ − θ̄) ∇θ_i`` and blocks ``−c ∇θ_i ∇θ_jᵀ`` of hinge ``h``."""
+        """Forces ``−c (θ − θ̄) ∇θ_i`` of hinge ``h``; its blocks ``−c ∇θ_i ∇θ_jᵀ`` added into
+        ``jac`` at their targets."""
         for i in range(4):
             force[4 * h + i] = -c * gap * grads[i]
             for j in range(4):
-                jac[16 * h + 4 * i + j] = -c * wp.outer(grads[i], grads[j])
+                wp.atomic_add(jac, target[16 * h + 4 * i + j], -c * wp.outer(grads[i], grads[j]))
 
     # Warp's generated adjoint of the sixteen unrolled blocks costs ~4× their forward; written
-    # out, with φ_i = ∂L/∂f_i and G_ij = ∂L/∂J_ij: ∂L/∂c = −(θ − θ̄) Σ φ_i·∇θ_i − Σ ∇θ_iᵀ G_ij ∇θ_j,
-    # ∂L/∂∇θ_i = −c (θ − θ̄) φ_i − c Σ_j (G_ij + G_jiᵀ) ∇θ_j.
+    # out, with φ_i = ∂L/∂f_i and G_ij = ∂L/∂J_ij (read at the block's target): ∂L/∂c =
+    # −(θ − θ̄) Σ φ_i·∇θ_i − Σ ∇θ_iᵀ G_ij ∇θ_j, ∂L/∂∇θ_i = −c (θ − θ̄) φ_i − c Σ_j (G_ij + G_jiᵀ) ∇θ_j.
     @wp.func_grad(write_hinge)
     def adjoint_write_hinge(
-        h: int, c: scalar, gap: scalar, grads: mat43, force: wp.array(dtype=vec3), jac: wp.array(dtype=mat33)
+        h: int, c: scalar, gap: scalar, grads: mat43, force: wp.array(dtype=vec3), target: wp.array(dtype=wp.int32),
+        jac: wp.array(dtype=mat33),
     ):
         adj_force = wp.adjoint[force]
         adj_jac = wp.adjoint[jac]
@@ -87,8 +90,8 @@ def _kernel(dtype: torch.dtype) -> ElementKernel:
             along += wp.dot(phi, grads[i])
             pulled = -c * gap * phi
             for j in range(4):
-                g_ij = adj_jac[16 * h + 4 * i + j]
-                g_ji = adj_jac[16 * h + 4 * j + i]
+                g_ij = adj_jac[target[16 * h + 4 * i + j]]
+                g_ji = adj_jac[target[16 * h + 4 * j + i]]
                 quadratic += wp.dot(grads[i], g_ij * grads[j])
                 pulled -= c * (g_ij * grads[j] + wp.transpose(g_ji) * grads[j])
             adj_grads[i] = pulled
@@ -101,7 +104,7 @@ def _kernel(dtype: torch.dtype) -> ElementKernel:
         x: wp.array(dtype=vec3), lookup_x: wp.array(dtype=vec3), hinges: wp.array2d(dtype=wp.int32),
         rest_length: wp.array(dtype=scalar), rest_area: wp.array(dtype=scalar), rest_angle: wp.array(dtype=scalar),
         row: wp.array(dtype=scalar), table: wp.array2d(dtype=scalar), signed_lookup: int,
-        force: wp.array(dtype=vec3), jac: wp.array(dtype=mat33),
+        block_target: wp.array(dtype=wp.int32), force: wp.array(dtype=vec3), jac: wp.array(dtype=mat33),
     ):
         h = wp.tid()
         x0 = x[hinges[h, 0]]
@@ -136,10 +139,13 @@ def _kernel(dtype: torch.dtype) -> ElementKernel:
         area = rest_area[h]
         ke = stiffness(table, row[h], tenth * curvature * length / area)
         c = ke * length * length / (scalar(4.0) * area)
-        write_hinge(h, c, theta - rest_angle[h], grads, force, jac)
+        write_hinge(h, c, theta - rest_angle[h], grads, force, block_target, jac)
 
-    inputs = (Arg(vec3), Arg(vec3), Arg(wp.int32, 2), Arg(scalar), Arg(scalar), Arg(scalar), Arg(scalar), Arg(scalar, 2), None)
-    return ElementKernel(bending, inputs, (Arg(vec3), Arg(mat33)))
+    inputs = (
+        Arg(vec3), Arg(vec3), Arg(wp.int32, 2), Arg(scalar), Arg(scalar), Arg(scalar), Arg(scalar), Arg(scalar, 2), None,
+        Arg(wp.int32),
+    )
+    return ElementKernel(bending, inputs, (Arg(vec3), Arg(mat33, summed=True)))
 
 
 def bending_forces(
@@ -153,6 +159,8 @@ def bending_forces(
     *,
     signed_lookup: bool = False,
     lookup_x: torch.Tensor | None = None,
+    block_target: torch.Tensor | None = None,
+    block_count: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-hinge bending forces and Gauss–Newton blocks, differentiable in ``x`` and ``table``.
 
@@ -167,14 +175,19 @@ def bending_forces(
         signed_lookup: Read the stiffness at the signed angle of ``lookup_x`` in DiffSim's
             orientation (module docstring) instead of at |θ|.
         lookup_x: Positions [m], [V, 3], whose angles the signed lookup reads (default ``x``).
+        block_target, block_count: The block of ``block_count`` each block ``[h, i, j]`` (at
+            ``16 h + 4 i + j``) is added into, int [16 H] (``_warp.block_targets``); ``None``:
+            the per-hinge blocks.
 
     Returns:
-        ``(force [H, 4, 3], jacobian [H, 4, 4, 3, 3])`` in N and N/m.
+        ``(force [H, 4, 3], jacobian)`` in N and N/m: the blocks ``∂f_i/∂x_j`` [H, 4, 4, 3, 3],
+        or with ``block_target`` their sums [block_count, 3, 3].
     """
     count = hinges.shape[0]
+    target, blocks = block_targets(block_target, block_count, 16 * count, x.device)
     force, jac = element_kernel_apply(
-        _kernel(x.dtype), count, [(4 * count, 3), (16 * count, 3, 3)],
+        _kernel(x.dtype), count, [(4 * count, 3), (blocks, 3, 3)],
         x, x if lookup_x is None else lookup_x, hinges, rest_length, rest_area, rest_angle, row, table,
-        int(signed_lookup),
+        int(signed_lookup), target,
     )
-    return force.view(count, 4, 3), jac.view(count, 4, 4, 3, 3)
+    return force.view(count, 4, 3), jac if block_target is not None else jac.view(count, 4, 4, 3, 3)

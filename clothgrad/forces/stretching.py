@@ -18,7 +18,7 @@ from functools import lru_cache
 import torch
 import warp as wp
 
-from clothgrad.forces._warp import Arg, ElementKernel, element_kernel_apply, warp_types
+from clothgrad.forces._warp import Arg, ElementKernel, block_targets, element_kernel_apply, warp_types
 from clothgrad.materials.lookup import STRETCHING_GRID_SIZE, stretching_grid
 
 
@@ -89,7 +89,7 @@ def _kernels(dtype: torch.dtype) -> tuple[ElementKernel, ElementKernel]:
     @wp.func
     def write_element(
         f: int, k: vec4, xu: vec3, xv: vec3, wu: vec3, wv: vec3, area: scalar,
-        force: wp.array(dtype=vec3), jac: wp.array(dtype=mat33),
+        force: wp.array(dtype=vec3), target: wp.array(dtype=wp.int32), jac: wp.array(dtype=mat33),
     ):
         g00 = scalar(0.5) * (wp.dot(xu, xu) - scalar(1.0))
         g11 = scalar(0.5) * (wp.dot(xv, xv) - scalar(1.0))
@@ -115,7 +115,7 @@ def _kernels(dtype: torch.dtype) -> tuple[ElementKernel, ElementKernel]:
                     + k[1] * (wu[a] * wv[b] * uv + wv[a] * wu[b] * wp.transpose(uv) + (g00p * vab + g11p * uab) * eye)
                     + scalar(0.5) * k[3] * wp.outer(shear_a, shear_b)
                 )
-                jac[9 * f + 3 * a + b] = -area * h
+                wp.atomic_add(jac, target[9 * f + 3 * a + b], -area * h)
 
     # Warp's generated adjoint of the nine unrolled blocks above costs ~9× the kernel's forward
     # (every temporary of the unrolled loops gets an adjoint), so the adjoint is written out:
@@ -125,7 +125,7 @@ def _kernels(dtype: torch.dtype) -> tuple[ElementKernel, ElementKernel]:
     @wp.func_grad(write_element)
     def adjoint_write_element(
         f: int, k: vec4, xu: vec3, xv: vec3, wu: vec3, wv: vec3, area: scalar,
-        force: wp.array(dtype=vec3), jac: wp.array(dtype=mat33),
+        force: wp.array(dtype=vec3), target: wp.array(dtype=wp.int32), jac: wp.array(dtype=mat33),
     ):
         half = scalar(0.5)
         zero = scalar(0.0)
@@ -186,8 +186,8 @@ def _kernels(dtype: torch.dtype) -> tuple[ElementKernel, ElementKernel]:
             t = vec3()  # ∂shear/∂s_a = Σ_b G_ab s_b + G_baᵀ s_b
             for b in range(3):
                 s_b = s[b]
-                g_ab = adj_jac[9 * f + 3 * a + b]
-                g_ba = adj_jac[9 * f + 3 * b + a]
+                g_ab = adj_jac[target[9 * f + 3 * a + b]]
+                g_ba = adj_jac[target[9 * f + 3 * b + a]]
                 m1 += wu[b] * g_ab
                 n1 += wv[b] * g_ab
                 m2 += wu[b] * g_ba
@@ -253,20 +253,20 @@ def _kernels(dtype: torch.dtype) -> tuple[ElementKernel, ElementKernel]:
     def stretching_direct(
         x: wp.array(dtype=vec3), faces: wp.array2d(dtype=wp.int32), weight_u: wp.array(dtype=vec3),
         weight_v: wp.array(dtype=vec3), area: wp.array(dtype=scalar), table: wp.array2d(dtype=scalar),
-        force: wp.array(dtype=vec3), jac: wp.array(dtype=mat33),
+        block_target: wp.array(dtype=wp.int32), force: wp.array(dtype=vec3), jac: wp.array(dtype=mat33),
     ):
         f = wp.tid()
         wu = weight_u[f]
         wv = weight_v[f]
         xu, xv = deformation(x, faces, f, wu, wv)
         k = direct_coefficients(table, wp.dot(xu, xu), wp.dot(xv, xv), wp.dot(xu, xv))
-        write_element(f, k, xu, xv, wu, wv, area[f], force, jac)
+        write_element(f, k, xu, xv, wu, wv, area[f], force, block_target, jac)
 
     @wp.kernel(module="unique")
     def stretching_tabulated(
         x: wp.array(dtype=vec3), faces: wp.array2d(dtype=wp.int32), weight_u: wp.array(dtype=vec3),
         weight_v: wp.array(dtype=vec3), area: wp.array(dtype=scalar), grid: wp.array(dtype=vec4),
-        force: wp.array(dtype=vec3), jac: wp.array(dtype=mat33),
+        block_target: wp.array(dtype=wp.int32), force: wp.array(dtype=vec3), jac: wp.array(dtype=mat33),
     ):
         f = wp.tid()
         wu = weight_u[f]
@@ -276,13 +276,13 @@ def _kernels(dtype: torch.dtype) -> tuple[ElementKernel, ElementKernel]:
         k = tabulated_coefficients(
             grid, half * (wp.dot(xu, xu) - scalar(1.0)), half * (wp.dot(xv, xv) - scalar(1.0)), half * wp.dot(xu, xv)
         )
-        write_element(f, k, xu, xv, wu, wv, area[f], force, jac)
+        write_element(f, k, xu, xv, wu, wv, area[f], force, block_target, jac)
 
     common = (Arg(vec3), Arg(wp.int32, 2), Arg(vec3), Arg(vec3), Arg(scalar))
-    outputs = (Arg(vec3), Arg(mat33))
+    outputs = (Arg(vec3), Arg(mat33, summed=True))
     return (
-        ElementKernel(stretching_direct, common + (Arg(scalar, 2),), outputs),
-        ElementKernel(stretching_tabulated, common + (Arg(vec4),), outputs),
+        ElementKernel(stretching_direct, common + (Arg(scalar, 2), Arg(wp.int32)), outputs),
+        ElementKernel(stretching_tabulated, common + (Arg(vec4), Arg(wp.int32)), outputs),
     )
 
 
@@ -296,6 +296,8 @@ def stretching_forces(
     *,
     tabulated: bool = False,
     grid: torch.Tensor | None = None,
+    block_target: torch.Tensor | None = None,
+    block_count: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-face stretching forces and matrix blocks, differentiable in ``x`` and ``table``.
 
@@ -309,10 +311,14 @@ def stretching_forces(
         tabulated: Use DiffSim's 30³ tabulated lookup instead of direct evaluation.
         grid: With ``tabulated``, ``stretching_grid(table)`` when the caller has it already (a
             rollout tabulates once for all its steps); ``None``: tabulated here.
+        block_target, block_count: The block of ``block_count`` each block ``[f, a, b]`` (at
+            ``9 f + 3 a + b``) is added into, int [9 F] (``_warp.block_targets``); ``None``: the
+            per-face blocks.
 
     Returns:
-        ``(force [F, 3, 3], jacobian [F, 3, 3, 3, 3])``: force [N] on each face's vertex ``a``,
-        and the block ``∂f_a/∂x_b`` [N/m] at ``[f, a, b]``.
+        ``(force [F, 3, 3], jacobian)``: force [N] on each face's vertex ``a``, and the blocks
+        ``∂f_a/∂x_b`` [N/m] at ``[f, a, b]`` of [F, 3, 3, 3, 3], or with ``block_target`` their
+        sums [block_count, 3, 3].
     """
     direct, tab = _kernels(x.dtype)
     face_count = faces.shape[0]
@@ -320,7 +326,8 @@ def stretching_forces(
         spec, lookup = tab, (stretching_grid(table) if grid is None else grid).reshape(-1, 4)
     else:
         spec, lookup = direct, table
+    target, blocks = block_targets(block_target, block_count, 9 * face_count, x.device)
     force, jac = element_kernel_apply(
-        spec, face_count, [(3 * face_count, 3), (9 * face_count, 3, 3)], x, faces, weight_u, weight_v, area, lookup
+        spec, face_count, [(3 * face_count, 3), (blocks, 3, 3)], x, faces, weight_u, weight_v, area, lookup, target
     )
-    return force.view(face_count, 3, 3), jac.view(face_count, 3, 3, 3, 3)
+    return force.view(face_count, 3, 3), jac if block_target is not None else jac.view(face_count, 3, 3, 3, 3)

@@ -12,7 +12,7 @@ from functools import lru_cache
 import torch
 import warp as wp
 
-from clothgrad.forces._warp import Arg, ElementKernel, element_kernel_apply, warp_types
+from clothgrad.forces._warp import Arg, ElementKernel, block_targets, element_kernel_apply, warp_types
 
 
 @lru_cache(maxsize=None)
@@ -26,7 +26,7 @@ def _kernel(dtype: torch.dtype) -> ElementKernel:
     def wind(
         x: wp.array(dtype=vec3), v: wp.array(dtype=vec3), faces: wp.array2d(dtype=wp.int32),
         area: wp.array(dtype=scalar), wind_velocity: wp.array(dtype=vec3), air_density: wp.array(dtype=scalar),
-        drag: wp.array(dtype=scalar), with_jacobian: int,
+        drag: wp.array(dtype=scalar), with_jacobian: int, block_target: wp.array(dtype=wp.int32),
         force: wp.array(dtype=vec3), jac: wp.array(dtype=mat33),
     ):
         f = wp.tid()
@@ -40,17 +40,16 @@ def _kernel(dtype: torch.dtype) -> ElementKernel:
         rho = air_density[0]
         cd = drag[0]
         total = rho * a * wp.abs(v_n) * v_n * n + cd * a * (v_rel - v_n * n)
-        nn = wp.outer(n, n)
-        block = wp.identity(n=3, dtype=scalar) * scalar(0.0)
-        if with_jacobian != 0:
-            block = -ninth * (scalar(2.0) * rho * a * wp.abs(v_n) * nn + cd * a * (wp.identity(n=3, dtype=scalar) - nn))
         for i in range(3):
             force[3 * f + i] = third * total
-            for j in range(3):
-                jac[9 * f + 3 * i + j] = block
+        if with_jacobian != 0:
+            nn = wp.outer(n, n)
+            block = -ninth * (scalar(2.0) * rho * a * wp.abs(v_n) * nn + cd * a * (wp.identity(n=3, dtype=scalar) - nn))
+            for k in range(9):
+                wp.atomic_add(jac, block_target[9 * f + k], block)
 
-    inputs = (Arg(vec3), Arg(vec3), Arg(wp.int32, 2), Arg(scalar), Arg(vec3), Arg(scalar), Arg(scalar), None)
-    return ElementKernel(wind, inputs, (Arg(vec3), Arg(mat33)))
+    inputs = (Arg(vec3), Arg(vec3), Arg(wp.int32, 2), Arg(scalar), Arg(vec3), Arg(scalar), Arg(scalar), None, Arg(wp.int32))
+    return ElementKernel(wind, inputs, (Arg(vec3), Arg(mat33, summed=True)))
 
 
 def wind_forces(
@@ -63,6 +62,8 @@ def wind_forces(
     drag: torch.Tensor,
     *,
     with_jacobian: bool = True,
+    block_target: torch.Tensor | None = None,
+    block_count: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-face wind forces and velocity-Jacobian blocks.
 
@@ -77,14 +78,19 @@ def wind_forces(
         air_density: Air density factor ρ [kg/m³], [] tensor.
         drag: Tangential drag coefficient c_d [kg/(m² s)], [] tensor.
         with_jacobian: Fill the blocks (else they are zero).
+        block_target, block_count: The block of ``block_count`` each block ``[f, a, b]`` (at
+            ``9 f + 3 a + b``) is added into, int [9 F] (``_warp.block_targets``); ``None``: the
+            per-face blocks.
 
     Returns:
-        ``(force [F, 3, 3] N, jacobian_v [F, 3, 3, 3, 3] N·s/m)``, block ``∂f_a/∂v_b`` at
-        ``[f, a, b]``.
+        ``(force [F, 3, 3] N, jacobian_v N·s/m)``: the blocks ``∂f_a/∂v_b`` at ``[f, a, b]`` of
+        [F, 3, 3, 3, 3], or with ``block_target`` their sums [block_count, 3, 3].
     """
     count = faces.shape[0]
+    target, blocks = block_targets(block_target, block_count, 9 * count, x.device)
     force, jac = element_kernel_apply(
-        _kernel(x.dtype), count, [(3 * count, 3), (9 * count, 3, 3)],
+        _kernel(x.dtype), count, [(3 * count, 3), (blocks, 3, 3)],
         x, v, faces, area, wind_velocity.reshape(1, 3), air_density.reshape(1), drag.reshape(1), int(with_jacobian),
+        target,
     )
-    return force.view(count, 3, 3), jac.view(count, 3, 3, 3, 3)
+    return force.view(count, 3, 3), jac if block_target is not None else jac.view(count, 3, 3, 3, 3)

@@ -81,26 +81,30 @@ def implicit_euler_step(
     cols = model.block_cols
     geometry_x = x if inputs.geometry_x is None else inputs.geometry_x
 
+    # the kernels add their matrix blocks into the pattern's blocks ([B, 3, 3] each)
+    blocks = model.pattern.block_count
     stretch_f, stretch_j = stretching_forces(
         x, model.face_indices_i32, model.face_weight_u, model.face_weight_v, model.face_area,
         params.stretching, tabulated=scene.stretching_lookup == "tabulated", grid=inputs.stretching_grid,
+        block_target=model.face_block_target, block_count=blocks,
     )
     bend_f, bend_j = bending_forces(
         x, model.hinge_indices, model.hinge_rest_length, model.hinge_rest_area, model.hinge_rest_angle,
         model.hinge_row, params.bending, signed_lookup=scene.bending_lookup == "signed", lookup_x=geometry_x,
+        block_target=model.hinge_block_target, block_count=blocks,
     )
     wind_f, wind_j = wind_forces(
         geometry_x, v, model.face_indices_i32, model.face_area, params.wind_velocity, params.wind_density,
-        params.wind_drag, with_jacobian=scene.wind_jacobian,
+        params.wind_drag, with_jacobian=scene.wind_jacobian, block_target=model.face_block_target, block_count=blocks,
     )
 
     force = model.face_vertex_scatter((stretch_f + wind_f).reshape(-1, 3)) + model.hinge_vertex_scatter(bend_f.reshape(-1, 3))
-    jx = model.face_block_scatter(stretch_j.reshape(-1, 3, 3)) + model.hinge_block_scatter(bend_j.reshape(-1, 3, 3))
+    jx = stretch_j + bend_j
     jx_v = block_matvec(jx, cols, model.block_row_scatter, v)  # of the internal forces, handles below
     damp_f, jv = damping_forces(jx, jx_v, params.damping)
     force = force + damp_f
     if scene.wind_jacobian:
-        jv = jv + model.face_block_scatter(wind_j.reshape(-1, 3, 3))
+        jv = jv + wind_j
 
     mass = params.density * model.vertex_area
     force = force + gravity_forces(mass, params.gravity)

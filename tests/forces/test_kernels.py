@@ -166,3 +166,87 @@ def test_wind_kernel_gradcheck(model):
     inputs = [t.clone().requires_grad_(True) for t in wind_inputs(model)]
     fn = lambda x, v, w, r, c: wind_forces(x, v, model.face_indices_i32, model.face_area, w, r, c)  # noqa: E731
     assert torch.autograd.gradcheck(fn, tuple(inputs), eps=1e-7, atol=1e-8, rtol=1e-6)
+
+
+def _pattern_targets(model: Model) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """The model's block targets of the face [9F] and hinge [16H] blocks, and the block count."""
+    return model.face_block_target, model.hinge_block_target, model.pattern.block_count
+
+
+def _scatter_sum(blocks: torch.Tensor, target: torch.Tensor, count: int) -> torch.Tensor:
+    """Per-element blocks summed into ``count`` blocks in element order (a CSR scatter-sum)."""
+    flat = blocks.reshape(-1, 3, 3)
+    order = torch.argsort(target.long(), stable=True)
+    total = torch.zeros(count, 3, 3, dtype=flat.dtype)
+    for k in order.tolist():  # one at a time: exactly the order of a row of the CSR product
+        total[target[k]] += flat[k]
+    return total
+
+
+def _summed_cases(model: Model):
+    """(name, per-element call, summed call, the per-element output's targets) of each kernel."""
+    face_target, hinge_target, count = _pattern_targets(model)
+    faces, wu, wv, area = stretch_args(model)
+    x = deformed(model, 1.05, 0.01)
+    x_bent = deformed(model, 1.0, 0.02)
+    wind_x, v, w, rho, cd = wind_inputs(model)
+    cases = []
+    for tabulated in (False, True):
+        call = lambda **kw: stretching_forces(x, faces, wu, wv, area, table(model), tabulated=tabulated, **kw)  # noqa: E731
+        cases.append((f"stretching tabulated={tabulated}", call, face_target))
+    cases.append(("bending", lambda **kw: bending_forces(x_bent, *bend_args(model), **kw), hinge_target))
+    cases.append(("wind", lambda **kw: wind_forces(wind_x, v, faces, area, w, rho, cd, **kw), face_target))
+    return cases, count
+
+
+def test_summed_blocks_equal_the_scatter_sum_bit_for_bit(model):
+    """With ``block_target`` each kernel adds its blocks into the pattern's blocks: on the CPU in
+    element order, so the sums equal a scatter-sum of the per-element blocks sorted by element
+    bit for bit (the simulator's trajectories did not change by a bit when assembly moved into
+    the kernels); the forces are the same."""
+    cases, count = _summed_cases(model)
+    for name, call, target in cases:
+        force, per_element = call()
+        summed_force, summed = call(block_target=target, block_count=count)
+        assert summed.shape == (count, 3, 3), name
+        assert torch.equal(summed, _scatter_sum(per_element, target, count)), name
+        assert torch.equal(summed_force, force), name
+        assert summed.abs().max() > 0, name
+
+
+def test_summed_blocks_gradcheck(model):
+    """The adjoints read each block's gradient at its target (blocks shared by several
+    elements): finite differences agree for the summed stretching, bending and wind blocks."""
+    face_target, hinge_target, count = _pattern_targets(model)
+    faces, wu, wv, area = stretch_args(model)
+    x = deformed(model, 1.05, 0.01).requires_grad_(True)
+    t = table(model).requires_grad_(True)
+    stretch = lambda x, t: stretching_forces(x, faces, wu, wv, area, t, block_target=face_target, block_count=count)  # noqa: E731
+    assert torch.autograd.gradcheck(stretch, (x, t), eps=1e-7, atol=1e-5, rtol=1e-6)
+    hinges, length, rest_area, angle, row, tab = bend_args(model)
+    xb = deformed(model, 1.0, 0.02).requires_grad_(True)
+    tab = tab.clone().requires_grad_(True)
+    bend = lambda x, t: bending_forces(  # noqa: E731
+        x, hinges, length, rest_area, angle, row, t, block_target=hinge_target, block_count=count
+    )
+    assert torch.autograd.gradcheck(bend, (xb, tab), eps=1e-7, atol=1e-9, rtol=1e-6)
+    wind_in = [a.clone().requires_grad_(True) for a in wind_inputs(model)]
+    wind = lambda x, v, w, r, c: wind_forces(  # noqa: E731
+        x, v, faces, area, w, r, c, block_target=face_target, block_count=count
+    )
+    assert torch.autograd.gradcheck(wind, tuple(wind_in), eps=1e-7, atol=1e-8, rtol=1e-6)
+
+
+def test_block_target_is_checked(model):
+    """A block target of the wrong length, out of range, or without a block count is refused
+    before the kernel runs."""
+    faces, wu, wv, area = stretch_args(model)
+    x = deformed(model, 1.0, 0.0)
+    call = lambda **kw: stretching_forces(x, faces, wu, wv, area, table(model), **kw)  # noqa: E731
+    target, count = model.face_block_target, model.pattern.block_count
+    with pytest.raises(ValueError, match="must have shape"):
+        call(block_target=target[:-1], block_count=count)
+    with pytest.raises(ValueError, match="out of range"):
+        call(block_target=target, block_count=int(target.max()))
+    with pytest.raises(ValueError, match="needs the block count"):
+        call(block_target=target)
