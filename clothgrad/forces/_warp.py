@@ -128,19 +128,14 @@ def _launch(spec: ElementKernel, dim: int, inputs: Sequence[Any], outputs: Seque
         wp.launch(spec.kernel, dim=dim, inputs=wp_inputs, outputs=wp_outputs, device=device)
 
 
-def _new_outputs(spec: ElementKernel, shapes: Sequence[tuple[int, ...]], like: torch.Tensor) -> list[torch.Tensor]:
-    """The output tensors of a launch (zeros for the outputs the kernel adds into)."""
-    return [
-        (torch.zeros if arg.summed else torch.empty)(shape, dtype=like.dtype, device=like.device)
-        for shape, arg in zip(shapes, spec.outputs)
-    ]
-
-
 class _ElementKernelFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, spec, dim, output_shapes, *inputs):  # type: ignore[override]
         ref = next(x for x in inputs if isinstance(x, torch.Tensor) and x.is_floating_point())
-        outputs = _new_outputs(spec, output_shapes, ref)
+        outputs = [
+            (torch.zeros if arg.summed else torch.empty)(shape, dtype=ref.dtype, device=ref.device)
+            for shape, arg in zip(output_shapes, spec.outputs)
+        ]
         _launch(spec, dim, inputs, outputs)
         ctx.spec, ctx.dim, ctx.output_shapes = spec, dim, output_shapes
         ctx.scalars = [None if isinstance(x, torch.Tensor) else x for x in inputs]
@@ -164,7 +159,8 @@ class _ElementKernelFunction(torch.autograd.Function):
             torch.zeros(s, dtype=ref.dtype, device=ref.device) if g is None else g.contiguous()
             for g, s in zip(grad_outputs, ctx.output_shapes)
         ]
-        scratch = _new_outputs(ctx.spec, ctx.output_shapes, ref)
+        # the adjoint launch replays the forward into outputs nobody reads
+        scratch = [torch.empty(s, dtype=ref.dtype, device=ref.device) for s in ctx.output_shapes]
         _launch(ctx.spec, ctx.dim, inputs, scratch, adj_inputs=adj_inputs, adj_outputs=adj_outputs)
         return (None, None, None, *adj_inputs)
 

@@ -99,6 +99,14 @@ def _kernel(dtype: torch.dtype) -> ElementKernel:
         wp.adjoint[gap] += -c * along
         wp.adjoint[grads] += adj_grads
 
+    # the backward pass reads none of the outputs: its replay of the forward skips the writes
+    @wp.func_replay(write_hinge)
+    def replay_write_hinge(
+        h: int, c: scalar, gap: scalar, grads: mat43, force: wp.array(dtype=vec3), target: wp.array(dtype=wp.int32),
+        jac: wp.array(dtype=mat33),
+    ):
+        pass
+
     @wp.kernel(module="unique")
     def bending(
         x: wp.array(dtype=vec3), lookup_x: wp.array(dtype=vec3), hinges: wp.array2d(dtype=wp.int32),

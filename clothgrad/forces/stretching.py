@@ -240,6 +240,14 @@ def _kernels(dtype: torch.dtype) -> tuple[ElementKernel, ElementKernel]:
         wp.adjoint[wv] += adj_wv
         wp.adjoint[area] += adj_area
 
+    # the backward pass reads none of the outputs: its replay of the forward skips the writes
+    @wp.func_replay(write_element)
+    def replay_write_element(
+        f: int, k: vec4, xu: vec3, xv: vec3, wu: vec3, wv: vec3, area: scalar,
+        force: wp.array(dtype=vec3), target: wp.array(dtype=wp.int32), jac: wp.array(dtype=mat33),
+    ):
+        pass
+
     @wp.func
     def deformation(x: wp.array(dtype=vec3), faces: wp.array2d(dtype=wp.int32), f: int, wu: vec3, wv: vec3):
         x0 = x[faces[f, 0]]

@@ -76,8 +76,25 @@ class _ScatterSum(torch.autograd.Function):
         return grad.index_select(0, index), None
 
 
+class _BlockProducts(torch.autograd.Function):
+    # y_b = A_b x_b, [B, 3]. Autograd's bmm backward forms ∂L/∂A_b = ȳ_b x_bᵀ as B matrix
+    # products of inner size 1 (3 ms for 45k blocks); the same products broadcast take 0.4 ms.
+    @staticmethod
+    def forward(ctx, blocks, vectors):  # type: ignore[override]
+        ctx.save_for_backward(blocks, vectors)
+        return torch.bmm(blocks, vectors.unsqueeze(-1)).squeeze(-1)
+
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[override]
+        blocks, vectors = ctx.saved_tensors
+        grad_blocks = grad[:, :, None] * vectors[:, None, :] if ctx.needs_input_grad[0] else None
+        grad_vectors = None
+        if ctx.needs_input_grad[1]:
+            grad_vectors = torch.bmm(blocks.transpose(1, 2), grad.unsqueeze(-1)).squeeze(-1)
+        return grad_blocks, grad_vectors
+
+
 def block_matvec(blocks: torch.Tensor, cols: torch.Tensor, row_scatter: Scatter, x: torch.Tensor) -> torch.Tensor:
     """``y = A x`` for block-sparse A (blocks [B, 3, 3] with block columns ``cols`` [B] and
     ``row_scatter`` summing over block rows) and x [V, 3]."""
-    products = torch.bmm(blocks, x[cols].unsqueeze(-1)).squeeze(-1)
-    return row_scatter(products)
+    return row_scatter(_BlockProducts.apply(blocks, x[cols]))
