@@ -1,18 +1,25 @@
-"""Block-sparse helpers in torch (differentiable): fixed-index scatter-sums and block mat-vecs.
+"""Block-sparse helpers in torch (differentiable): fixed-index scatter-sums, scaled block sums
+and block mat-vecs.
 
 ``torch.index_add`` is slow on CPU for the ~10⁴-row scatters of assembly (about 1 ms each at
 289 vertices); a precomputed 0/1 CSR matrix does the same sum about 9× faster, and the adjoint of
 a scatter-sum is a plain gather. On the CPU the product runs in SciPy (single-threaded): torch's
 sparse kernels use OpenMP threads, which slow down by 10–50× when another process keeps a core
 busy (measured: 7 ms instead of 0.1 ms per scatter on the 2-core machine).
+
+The contact blocks of a step change their targets every step (no matrix to precompute) and come
+in millions at 64²: ``block_sums`` adds them in a Warp kernel (``torch.index_add`` with a scale:
+536 ms for 1.8M blocks, the kernel 14 ms).
 """
 
-from __future__ import annotations
-
 import warnings
+from functools import lru_cache
 
 import numpy as np
 import torch
+import warp as wp
+
+import clothgrad.forces._warp  # noqa: F401  (initializes Warp once, quietly)
 
 
 class Scatter:
@@ -98,3 +105,75 @@ def block_matvec(blocks: torch.Tensor, cols: torch.Tensor, row_scatter: Scatter,
     """``y = A x`` for block-sparse A (blocks [B, 3, 3] with block columns ``cols`` [B] and
     ``row_scatter`` summing over block rows) and x [V, 3]."""
     return row_scatter(_BlockProducts.apply(blocks, x[cols]))
+
+
+@lru_cache(maxsize=None)
+def _block_sum_kernel(dtype: torch.dtype):
+    scalar = {torch.float64: wp.float64, torch.float32: wp.float32}[dtype]
+    mat33 = wp.types.matrix((3, 3), scalar)
+    fused = "fma" if dtype == torch.float64 else "fmaf"
+
+    @wp.func_native(f"return {fused}(a, b, c);")
+    def multiply_add(a: scalar, b: scalar, c: scalar) -> scalar: ...
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def block_sum(blocks: wp.array(dtype=mat33), index: wp.array(dtype=wp.int64), factor: scalar,
+                  total: wp.array(dtype=mat33)):
+        # one thread adds every block (the CPU runs a kernel's elements in order): each entry
+        # t ← fma(factor, b, t), one rounding per block, in the order of the blocks
+        for k in range(blocks.shape[0]):
+            target = int(index[k])
+            block = blocks[k]
+            summed = total[target]
+            for r in range(3):
+                for c in range(3):
+                    summed[r, c] = multiply_add(factor, block[r, c], summed[r, c])
+            total[target] = summed
+
+    return block_sum
+
+
+class _BlockSums(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, blocks, index, count, factor):  # type: ignore[override]
+        ctx.save_for_backward(index)
+        ctx.factor = factor
+        total = blocks.new_zeros(count, 3, 3)
+        if blocks.device.type != "cpu":
+            return total.index_add(0, index, blocks, alpha=factor)
+        mat33 = wp.types.matrix((3, 3), {torch.float64: wp.float64, torch.float32: wp.float32}[blocks.dtype])
+        wp.launch(
+            _block_sum_kernel(blocks.dtype), dim=1,
+            inputs=[wp.from_torch(blocks.detach().contiguous(), dtype=mat33), wp.from_torch(index.contiguous()), factor],
+            outputs=[wp.from_torch(total, dtype=mat33)], device="cpu",
+        )
+        return total
+
+    # ∂L/∂block_k = factor · ∂L/∂total[index_k] (as torch's index_add backward: gather, then scale)
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[override]
+        (index,) = ctx.saved_tensors
+        return grad.index_select(0, index) * ctx.factor, None, None, None
+
+
+def block_sums(blocks: torch.Tensor, index: torch.Tensor, count: int, factor: float) -> torch.Tensor:
+    """``factor ×`` the blocks summed by target: ``zeros(count, 3, 3).index_add(0, index,
+    blocks, alpha=factor)``, differentiable in ``blocks``.
+
+    On the CPU one Warp kernel thread adds the blocks in their order, each entry by a fused
+    multiply–add (one rounding: what torch's vectorized CPU ``index_add`` computes, so the sums
+    are its bits on this project's machines, and the same on every CPU); elsewhere torch's
+    ``index_add`` (atomic adds in no fixed order).
+
+    Args:
+        blocks: Blocks [N, 3, 3] (float32 or float64).
+        index: Target block of each, int64 [N] in [0, count).
+        count: Number of target blocks.
+        factor: Scale of every block.
+
+    Returns:
+        The sums [count, 3, 3].
+    """
+    if index.dtype != torch.int64 or index.shape != blocks.shape[:1]:
+        raise ValueError(f"block_sums needs an int64 index of shape ({blocks.shape[0]},), got {index.dtype} {tuple(index.shape)}")
+    return _BlockSums.apply(blocks.reshape(-1, 3, 3), index, count, float(factor))

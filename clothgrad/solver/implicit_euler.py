@@ -22,7 +22,7 @@ from clothgrad.forces.repulsion import ContactPairs, repulsion_forces
 from clothgrad.forces.stretching import stretching_forces
 from clothgrad.forces.wind import wind_forces
 from clothgrad.model import Model
-from clothgrad.solver.blocks import block_matvec
+from clothgrad.solver.blocks import block_matvec, block_sums
 from clothgrad.solver.linear import LinearSolver, block_solve
 from clothgrad.solver.patterns import GrowingPattern, PatternCache
 from clothgrad.state import Params
@@ -182,8 +182,7 @@ class _ContactTerms:
     def _summed(self, blocks: torch.Tensor, factor: float) -> torch.Tensor:
         """``factor ×`` the pairs' blocks [P, 4, 4, 3, 3] summed onto the pattern, [B, 3, 3]."""
         count = self.pattern.block_count
-        summed = blocks.new_zeros(count + 1, 3, 3).index_add(0, self.slots, blocks.reshape(-1, 3, 3), alpha=factor)
-        return summed[:count]
+        return block_sums(blocks.reshape(-1, 3, 3), self.slots, count + 1, factor)[:count]
 
     def add_repulsion(self, force, jx_v, matrix, h: float):
         """Force [V, 3], ``∂f/∂x v`` [V, 3] and matrix with the repulsion; the grown pattern."""

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from clothgrad.model import BlockPattern
-from clothgrad.solver.blocks import Scatter, block_matvec
+from clothgrad.solver.blocks import Scatter, block_matvec, block_sums
 from clothgrad.solver.linear import LinearSolver, block_solve
 from clothgrad.solver import linear, patterns
 from clothgrad.solver.patterns import GrowingPattern, PatternCache
@@ -276,6 +276,43 @@ def test_scatter_sums_rows_and_its_adjoint_gathers():
     torch.testing.assert_close(scatter(values), expected, rtol=0, atol=1e-15)
     assert not scatter(values)[3].any()
     assert torch.autograd.gradcheck(scatter, (values,))
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_block_sums_add_in_order_with_one_rounding(dtype):
+    """``block_sums`` is ``factor ×`` the blocks summed by target, each entry updated in block
+    order by a fused multiply–add (t ← fl(t + factor · b), one rounding), exactly: against a
+    reference in exact rational arithmetic, rounded after every block; and within rounding of
+    torch's ``index_add`` (on AVX2 CPUs the same bits)."""
+    from fractions import Fraction
+
+    generator = torch.Generator().manual_seed(7)
+    index = torch.randint(0, 5, (40,), generator=generator)
+    blocks = (torch.randn(40, 3, 3, generator=generator, dtype=F64) * 1e3).to(dtype)
+    factor = -(0.02 * 0.02)
+    total = block_sums(blocks, index, 6, factor)
+    expected = torch.zeros(6, 3, 3, dtype=dtype)
+    factor_exact = Fraction(float(torch.tensor(factor, dtype=dtype)))
+    for k in range(40):
+        for r in range(3):
+            for c in range(3):
+                exact = Fraction(expected[index[k], r, c].item()) + factor_exact * Fraction(blocks[k, r, c].item())
+                expected[index[k], r, c] = float(exact)  # to float64, then (float32) to the dtype
+    assert torch.equal(total, expected)
+    assert not total[5].any()
+    reference = torch.zeros(6, 3, 3, dtype=dtype).index_add(0, index, blocks, alpha=factor)
+    torch.testing.assert_close(total, reference, rtol=4 * torch.finfo(dtype).eps, atol=0)
+
+
+def test_block_sums_gradient_and_checks():
+    """The gradient of ``block_sums`` passes gradcheck; an index of another dtype or length is refused."""
+    index = torch.tensor([2, 0, 2, 1, 2, 0])
+    values = torch.randn(6, 3, 3, generator=torch.Generator().manual_seed(3), dtype=F64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda v: block_sums(v, index, 4, -0.3), (values,))
+    with pytest.raises(ValueError, match="int64 index"):
+        block_sums(values, index.to(torch.int32), 4, 1.0)
+    with pytest.raises(ValueError, match="int64 index"):
+        block_sums(values, index[:-1], 4, 1.0)
 
 
 def test_block_matvec_matches_dense_product():
