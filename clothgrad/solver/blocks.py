@@ -19,7 +19,7 @@ import numpy as np
 import torch
 import warp as wp
 
-import clothgrad.forces._warp  # noqa: F401  (initializes Warp once, quietly)
+from clothgrad.forces._warp import warp_types  # (its import initializes Warp once, quietly)
 
 
 class Scatter:
@@ -109,8 +109,8 @@ def block_matvec(blocks: torch.Tensor, cols: torch.Tensor, row_scatter: Scatter,
 
 @lru_cache(maxsize=None)
 def _block_sum_kernel(dtype: torch.dtype):
-    scalar = {torch.float64: wp.float64, torch.float32: wp.float32}[dtype]
-    mat33 = wp.types.matrix((3, 3), scalar)
+    types = warp_types(dtype)
+    scalar, mat33 = types.scalar, types.mat33
     fused = "fma" if dtype == torch.float64 else "fmaf"
 
     @wp.func_native(f"return {fused}(a, b, c);")
@@ -141,7 +141,7 @@ class _BlockSums(torch.autograd.Function):
         total = blocks.new_zeros(count, 3, 3)
         if blocks.device.type != "cpu":
             return total.index_add(0, index, blocks, alpha=factor)
-        mat33 = wp.types.matrix((3, 3), {torch.float64: wp.float64, torch.float32: wp.float32}[blocks.dtype])
+        mat33 = warp_types(blocks.dtype).mat33
         wp.launch(
             _block_sum_kernel(blocks.dtype), dim=1,
             inputs=[wp.from_torch(blocks.detach().contiguous(), dtype=mat33), wp.from_torch(index.contiguous()), factor],
@@ -176,4 +176,8 @@ def block_sums(blocks: torch.Tensor, index: torch.Tensor, count: int, factor: fl
     """
     if index.dtype != torch.int64 or index.shape != blocks.shape[:1]:
         raise ValueError(f"block_sums needs an int64 index of shape ({blocks.shape[0]},), got {index.dtype} {tuple(index.shape)}")
+    if index.numel():
+        low, high = (int(v) for v in torch.aminmax(index))
+        if low < 0 or high >= count:
+            raise ValueError(f"block_sums index out of range [0, {count}): {low} … {high}")
     return _BlockSums.apply(blocks.reshape(-1, 3, 3), index, count, float(factor))

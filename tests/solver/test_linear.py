@@ -305,7 +305,8 @@ def test_block_sums_add_in_order_with_one_rounding(dtype):
 
 
 def test_block_sums_gradient_and_checks():
-    """The gradient of ``block_sums`` passes gradcheck; an index of another dtype or length is refused."""
+    """The gradient of ``block_sums`` passes gradcheck; an index of another dtype or length, or out
+    of range, is refused before the kernel runs."""
     index = torch.tensor([2, 0, 2, 1, 2, 0])
     values = torch.randn(6, 3, 3, generator=torch.Generator().manual_seed(3), dtype=F64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda v: block_sums(v, index, 4, -0.3), (values,))
@@ -313,6 +314,8 @@ def test_block_sums_gradient_and_checks():
         block_sums(values, index.to(torch.int32), 4, 1.0)
     with pytest.raises(ValueError, match="int64 index"):
         block_sums(values, index[:-1], 4, 1.0)
+    with pytest.raises(ValueError, match="out of range"):
+        block_sums(values, index, 2, 1.0)
 
 
 def test_block_matvec_matches_dense_product():
