@@ -46,7 +46,11 @@ _ROUNDING_MARGIN = 1e-6
 _TIME_SLABS = 2
 """Equal sub-intervals of the step whose end boxes the in-traversal separation test reads."""
 _CAPACITY_GROWTH = 2
-"""A pair kernel's first output capacity: this many times what the same query found last."""
+"""A pair kernel's first output capacity: this many times what the same query found last ..."""
+_CAPACITY_PER_QUERY = 8
+"""... and at least this many pairs per query (8 bytes each, written only when found): the first
+pass after a zone solve finds ~3 a query where the pass before found ~0.3 (on the paper's
+dialect's 64² pyramid 17 of 167 launches of its first 6 steps ran twice: ~0.3 s a step)."""
 _RESEARCHED_SHARE = 0.2
 """``close_candidates`` searches only around the moved vertices while they are at most this share
 (on the 64 × 64 pyramid: 15 % moved 0.09 s instead of 0.28, 27 % 0.22 s instead of 0.16)."""
@@ -650,7 +654,7 @@ class BroadPhase:
         off, thicknesses), so it rarely has to run twice."""
         lists = 1 if close_thickness is None else 2
         keys = [(kernel.key, *purpose, k) for k in range(lists)]
-        expected = (1 if purpose[0] else 4) * queries.shape[0]
+        expected = (1 if purpose[0] else 4) * _CAPACITY_PER_QUERY * queries.shape[0]
         hints = [max(expected, _CAPACITY_GROWTH * self._last_found.get(key, 0)) for key in keys]
         boxes = query_elements.tree
         if close_thickness is not None:
