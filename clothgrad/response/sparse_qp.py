@@ -272,15 +272,17 @@ class _NormalMatrix:
         block_of = np.where(block_valid, G.indices[entry[:, ::b]] // b, 0)
         block_first, block_second = np.tril_indices(block_valid.shape[1])
         block_pair_valid = block_valid[:, block_first] & block_valid[:, block_second]
+        # blocks (A, B), A >= B, keyed column-major (B, A): sorted, a block column's diagonal first
         keys = np.concatenate([
-            (block_of[:, block_first] * blocks + block_of[:, block_second])[block_pair_valid],
+            (block_of[:, block_second] * blocks + block_of[:, block_first])[block_pair_valid],
             np.arange(blocks) * (blocks + 1),  # every diagonal block, for W's diagonal
         ])
         unique, target = unique_inverse(keys)
         block_pair = np.zeros(block_pair_valid.shape, dtype=np.int64)  # 0 where no pair (masked below)
         block_pair[block_pair_valid] = target[: keys.size - blocks]
-        # a block (A, B) holds b² entries, a diagonal one (A, A) its b (b + 1) / 2 lower ones
-        block_rows, block_cols = unique // blocks, unique % blocks
+        # a block (A, B) holds b² entries (row-major), a diagonal one (A, A) its b (b + 1) / 2
+        # lower ones
+        block_cols, block_rows = np.divmod(unique, blocks)
         off_r, off_c = np.divmod(np.arange(b * b), b)
         diag_r, diag_c = np.tril_indices(b)
         diagonal_block = block_rows == block_cols
@@ -289,12 +291,25 @@ class _NormalMatrix:
         in_block_r = np.where(diagonal_block[:, None], np.pad(diag_r, (0, b * b - diag_r.size)), off_r)
         in_block_c = np.where(diagonal_block[:, None], np.pad(diag_c, (0, b * b - diag_c.size)), off_c)
         within = np.arange(b * b)[None, :] < sizes[:, None]
-        self._pattern = CholeskyPattern(
-            (b * block_rows[:, None] + in_block_r)[within], (b * block_cols[:, None] + in_block_c)[within], n,
-        )
-        # the place of each entry of the pattern in CHOLMOD's order
-        place = np.empty(offset[-1], dtype=np.int64)
-        place[self._pattern.order] = np.arange(offset[-1])
+        # the place of each entry in CHOLMOD's column-major order, in closed form: block column B
+        # (n_B blocks, its diagonal first) starts after the entries of the columns before it; its
+        # scalar column b B + c holds b − c entries of the diagonal block, then b of each other
+        # block in row order. Entries given in that order are what CHOLMOD stores (cvxopt builds
+        # the matrix from sorted triplets twice as fast).
+        column_blocks = np.bincount(block_cols, minlength=blocks)
+        column_first_block = np.concatenate([[0], np.cumsum(column_blocks)])[:-1]
+        column_entries = b * (b + 1) // 2 + b * b * (column_blocks - 1)
+        column_start = np.concatenate([[0], np.cumsum(column_entries)])[:-1]
+        rank = (np.arange(unique.size) - column_first_block[block_cols])[:, None]  # 0: the diagonal
+        others = column_blocks[block_cols][:, None] - 1
+        col = in_block_c
+        before = column_start[block_cols][:, None] + col * b - col * (col - 1) // 2 + col * b * others
+        in_column = np.where(diagonal_block[:, None], in_block_r - col, (b - col) + b * (rank - 1) + in_block_r)
+        place = (before + in_column)[within]
+        rows, cols = np.empty_like(place), np.empty_like(place)
+        rows[place] = (b * block_rows[:, None] + in_block_r)[within]
+        cols[place] = (b * block_cols[:, None] + in_block_c)[within]
+        self._pattern = CholeskyPattern(rows, cols, n)
         # each coordinate pair's entry: its block pair's first entry plus its place in the block,
         # which depends on the slots alone (a row's two block slots hold distinct blocks)
         first_block, second_block = first // b, second // b

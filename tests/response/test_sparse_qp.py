@@ -202,7 +202,8 @@ def _vertex_rows(m: int, vertices: int, seed: int) -> sp.csr_matrix:
 def test_normal_matrix_on_vertex_blocks_is_the_normal_matrix(broken):
     """The interior point's ``W + Gᵀ D G`` built on 3 × 3 vertex blocks (a zone's rows) solves
     like the matrix assembled by SciPy; a G whose rows do not hold whole coordinate triples is
-    read column by column, with the same result."""
+    read column by column, with the same result. Either way its entries reach CHOLMOD in
+    CHOLMOD's own (column-major) order."""
     G = _vertex_rows(300, 80, seed=3)
     if broken:  # drop one stored entry: its row no longer holds whole triples
         G = sp.csr_matrix((np.delete(G.data, 4), np.delete(G.indices, 4), np.r_[G.indptr[:1], G.indptr[1:] - (G.indptr[1:] > 4)]),
@@ -211,6 +212,7 @@ def test_normal_matrix_on_vertex_blocks_is_the_normal_matrix(broken):
     rng = np.random.default_rng(4)
     diagonal, weights, rhs = rng.random(G.shape[1]) + 0.5, rng.random(G.shape[0]) + 0.1, rng.normal(size=G.shape[1])
     normal = sparse_qp._NormalMatrix(G, diagonal)
+    assert np.array_equal(normal._pattern.order, np.arange(normal._pattern.order.size))
     normal.factorize(weights)
     expected = sp.linalg.spsolve((sp.diags(diagonal) + G.T @ sp.diags(weights) @ G).tocsc(), rhs)
     assert relative_error(normal.solve(rhs), expected) < 1e-12
