@@ -112,7 +112,7 @@ class Model:
         handle_nodes: Handled vertices, int64 [N]; ``handle_anchors`` their initial positions
             [m], [N, 3].
         pattern: Block pattern of the implicit matrix (faces, hinges, diagonal).
-        face_blocks, diagonal_blocks: Pattern block of each face vertex pair / each vertex.
+        diagonal_blocks: Pattern block of each vertex.
         face_vertex_scatter, hinge_vertex_scatter: Sum per-corner face forces [3F] / hinge forces
             [4H] into vertices; ``block_row_scatter`` sums over block rows (for mat-vecs).
         face_block_target, hinge_block_target: The pattern block each face block [9F] / hinge
@@ -271,11 +271,10 @@ class Model:
         self.pattern = pattern
         self.block_rows = pattern.rows.to(self.device)
         self.block_cols = pattern.cols.to(self.device)
-        self.face_blocks = to_device(index[:nf])
         self.diagonal_blocks = to_device(index[nf + nh :])
         self.face_vertex_scatter = Scatter(to_device(faces.flatten()), v)
         self.hinge_vertex_scatter = Scatter(to_device(hinges.flatten()), v)
-        self.face_block_target = self.face_blocks.to(torch.int32)
+        self.face_block_target = to_device(index[:nf].astype(np.int32))
         self.hinge_block_target = to_device(index[nf : nf + nh].astype(np.int32))
         self.block_row_scatter = Scatter(self.block_rows, v)
 

@@ -32,6 +32,18 @@ def check_tensor(
     return value
 
 
+def check_index_range(name: str, index: torch.Tensor, count: int) -> None:
+    """Check that every entry of an integer ``index`` tensor lies in ``[0, count)`` (one pass).
+
+    Raises:
+        ValueError: An entry out of range (the message gives the smallest and largest).
+    """
+    if index.numel():
+        low, high = (int(v) for v in torch.aminmax(index))
+        if low < 0 or high >= count:
+            raise ValueError(f"{name} out of range [0, {count}): {low} … {high}")
+
+
 DEGENERATE_AREA_RATIO = 1e-10
 """A face whose world-space area is at most this fraction of its rest (material-space) area is
 degenerate: zero to round-off (float64 round-off of an area is ~1e-14 of it for the built-in

@@ -22,6 +22,7 @@ import torch
 import warp as wp
 
 from clothgrad._warp_runtime import init_warp
+from clothgrad.validation import check_index_range
 
 wp.config.log_level = wp.LOG_WARNING
 init_warp()
@@ -187,8 +188,7 @@ def block_targets(target: torch.Tensor | None, count: int | None, slots: int, de
         raise ValueError("block_targets needs the block count with a target")
     if target.shape != (slots,):
         raise ValueError(f"block target must have shape ({slots},), got {tuple(target.shape)}")
-    if slots and (int(target.min()) < 0 or int(target.max()) >= count):
-        raise ValueError(f"block target out of range [0, {count}): {int(target.min())} … {int(target.max())}")
+    check_index_range("block target", target, count)
     return target.to(device=device, dtype=torch.int32).contiguous(), count
 
 

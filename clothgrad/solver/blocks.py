@@ -9,7 +9,7 @@ busy (measured: 7 ms instead of 0.1 ms per scatter on the 2-core machine).
 
 The contact blocks of a step change their targets every step (no matrix to precompute) and come
 in millions at 64²: ``block_sums`` adds them in a Warp kernel (``torch.index_add`` with a scale:
-536 ms for 1.8M blocks, the kernel 14 ms).
+359–536 ms for 1.8M blocks, the kernel 48 ms).
 """
 
 import warnings
@@ -20,6 +20,7 @@ import torch
 import warp as wp
 
 from clothgrad.forces._warp import warp_types  # (its import initializes Warp once, quietly)
+from clothgrad.validation import check_index_range
 
 
 class Scatter:
@@ -176,8 +177,5 @@ def block_sums(blocks: torch.Tensor, index: torch.Tensor, count: int, factor: fl
     """
     if index.dtype != torch.int64 or index.shape != blocks.shape[:1]:
         raise ValueError(f"block_sums needs an int64 index of shape ({blocks.shape[0]},), got {index.dtype} {tuple(index.shape)}")
-    if index.numel():
-        low, high = (int(v) for v in torch.aminmax(index))
-        if low < 0 or high >= count:
-            raise ValueError(f"block_sums index out of range [0, {count}): {low} … {high}")
+    check_index_range("block_sums index", index, count)
     return _BlockSums.apply(blocks.reshape(-1, 3, 3), index, count, float(factor))
